@@ -1,0 +1,1 @@
+"""Synthetic images of emitter-lit cubesats with exact ground truth."""

@@ -1,0 +1,23 @@
+"""Build of the C solver core as a CPython extension.
+
+Metadata lives in pyproject.toml; this file only declares the extension,
+because setuptools' Extension needs NumPy's include path at build time.
+"""
+import glob
+
+import numpy
+from setuptools import Extension, setup
+
+core_sources = sorted(glob.glob("pipeline/core/*.c"))
+
+setup(
+    ext_modules=[
+        Extension(
+            "pipeline._core",
+            sources=core_sources,
+            include_dirs=["pipeline/core", numpy.get_include()],
+            define_macros=[("NPY_NO_DEPRECATED_API", "NPY_1_7_API_VERSION")],
+            extra_compile_args=["-std=c99", "-O2", "-Wall", "-Wextra"],
+        )
+    ]
+)
