@@ -22,9 +22,269 @@
 
 /* ===== end section: OLAE and pose ===== */
 
+/* ===== section: bench ===== */
+/*
+ * Timing loops for `orthopose bench` (pipeline/bench.py).  The clock
+ * (CLOCK_MONOTONIC) is read around a whole C loop, so neither Python nor
+ * NumPy blurs the comparison.  Solvers are alternated round by round as the
+ * thesis did (ch. IV.F: A, B, A, B, ...).  Every result feeds a checksum that
+ * is returned, so the compiler cannot drop the work; the core functions live
+ * in other translation units and are not inlined.  Geometry that is fixed
+ * per target (orthogonal geometry, tailored OLAE target) is set up once,
+ * outside the timed loop, as the solvers are meant to be used.
+ * Each family is compiled only once its core file has landed.
+ */
+#include <time.h>
+#if defined(__has_include)
+#  if __has_include("p3p.h") && __has_include("p3p.c")
+#    include "p3p.h"
+#    define OP_BENCH_HAVE_P3P 1
+#  endif
+#  if __has_include("olae.h") && __has_include("olae.c")
+#    include "olae.h"
+#    define OP_BENCH_HAVE_OLAE 1
+#  endif
+#endif
+
+#if defined(OP_BENCH_HAVE_P3P) || defined(OP_BENCH_HAVE_OLAE)
+static double op_bench_now_ns(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec * 1e9 + (double)ts.tv_nsec;
+}
+
+/* C-contiguous float64 array with `ndim` dims: a non-empty leading batch and
+ * then the trailing sizes `tail` (-1: any). */
+static PyArrayObject *op_bench_array(PyObject *obj, int ndim, const npy_intp *tail,
+                                     const char *what)
+{
+    PyArrayObject *arr = (PyArrayObject *)PyArray_FROMANY(obj, NPY_DOUBLE, ndim, ndim,
+                                                          NPY_ARRAY_IN_ARRAY);
+    int d;
+    if (!arr) return NULL;
+    for (d = 1; d < ndim; d++) {
+        if (tail[d - 1] >= 0 && PyArray_DIM(arr, d) != tail[d - 1]) {
+            PyErr_Format(PyExc_ValueError, "%s: wrong shape (dimension %d)", what, d);
+            Py_DECREF(arr);
+            return NULL;
+        }
+    }
+    if (PyArray_DIM(arr, 0) < 1) {
+        PyErr_Format(PyExc_ValueError, "%s: empty batch", what);
+        Py_DECREF(arr);
+        return NULL;
+    }
+    return arr;
+}
+
+#define OP_BENCH_MAX_SOLVERS 8
+#endif
+
+#ifdef OP_BENCH_HAVE_P3P
+/* Solver codes of bench_p3p. */
+enum { OPB_KNEIP = 0, OPB_KNEIP_NORMALIZED = 1, OPB_KNEIP_ORTHOGONAL = 2, OPB_KNEIP_SQUARE = 3 };
+
+#define OPB_P3P_LOOP(CALL)                                            \
+    for (m = 0; m < M; m++) {                                         \
+        const double *fm = f + 9 * m;                                 \
+        const double *Pm = P + 9 * m;                                 \
+        (void)Pm;                                                     \
+        for (rep = 0; rep < reps; rep++) {                            \
+            int ns = CALL;                                            \
+            chk += ns;                                                \
+            if (ns > 0) chk += t[0];                                  \
+        }                                                             \
+    }
+
+PyDoc_STRVAR(bench_p3p_doc,
+"bench_p3p(bearings, points, a, b, reps, rounds, solvers) -> (ns, checksum)\n\n"
+"bearings, points: (M, 3, 3) float64.  For each of `rounds` rounds and each\n"
+"solver code in `solvers` in turn (0 kneip, 1 kneip_normalized,\n"
+"2 kneip_orthogonal(a, b), 3 kneip_square(a)), solves every problem `reps`\n"
+"times in a row and returns ns per solve, shape (rounds, len(solvers)).");
+
+static PyObject *bench_p3p(PyObject *self, PyObject *args)
+{
+    PyObject *fo, *Po, *so;
+    double a, b;
+    Py_ssize_t reps, rounds;
+    npy_intp tail33[2] = {3, 3};
+    PyArrayObject *fa = NULL, *Pa = NULL, *sa = NULL, *out = NULL;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOddnnO", &fo, &Po, &a, &b, &reps, &rounds, &so)) return NULL;
+    if (reps < 1 || rounds < 1) {
+        PyErr_SetString(PyExc_ValueError, "reps and rounds must be >= 1");
+        return NULL;
+    }
+    fa = op_bench_array(fo, 3, tail33, "bearings");
+    Pa = fa ? op_bench_array(Po, 3, tail33, "points") : NULL;
+    sa = Pa ? (PyArrayObject *)PyArray_FROMANY(so, NPY_INT, 1, 1, NPY_ARRAY_IN_ARRAY) : NULL;
+    if (!sa) goto fail;
+    if (PyArray_DIM(Pa, 0) != PyArray_DIM(fa, 0)) {
+        PyErr_SetString(PyExc_ValueError, "bearings and points: different batch sizes");
+        goto fail;
+    }
+    {
+        const npy_intp M = PyArray_DIM(fa, 0);
+        const int K = (int)PyArray_DIM(sa, 0);
+        const double *f = (const double *)PyArray_DATA(fa);
+        const double *P = (const double *)PyArray_DATA(Pa);
+        const int *codes = (const int *)PyArray_DATA(sa);
+        npy_intp dims[2];
+        double *res, chk = 0.0;
+        op_orthogonal_geometry g;
+        int k, bad = 0;
+        Py_ssize_t r;
+        if (K < 1 || K > OP_BENCH_MAX_SOLVERS) {
+            PyErr_SetString(PyExc_ValueError, "solvers: 1 to 8 codes");
+            goto fail;
+        }
+        for (k = 0; k < K; k++)
+            if (codes[k] < 0 || codes[k] > 3) bad = 1;
+        if (bad) {
+            PyErr_SetString(PyExc_ValueError, "solvers: codes 0..3");
+            goto fail;
+        }
+        if (!op_orthogonal_geometry_init(&g, a, b)) {
+            PyErr_SetString(PyExc_ValueError, "a and b must be positive and finite");
+            goto fail;
+        }
+        dims[0] = (npy_intp)rounds;
+        dims[1] = K;
+        out = (PyArrayObject *)PyArray_SimpleNew(2, dims, NPY_DOUBLE);
+        if (!out) goto fail;
+        res = (double *)PyArray_DATA(out);
+        Py_BEGIN_ALLOW_THREADS
+        for (r = 0; r < rounds; r++) {
+            for (k = 0; k < K; k++) {
+                double R[36], t[12], t0, t1;
+                npy_intp m;
+                Py_ssize_t rep;
+                t0 = op_bench_now_ns();
+                switch (codes[k]) {
+                case OPB_KNEIP:
+                    OPB_P3P_LOOP(op_p3p_kneip(fm, Pm, R, t))
+                    break;
+                case OPB_KNEIP_NORMALIZED:
+                    OPB_P3P_LOOP(op_p3p_kneip_normalized(fm, Pm, R, t))
+                    break;
+                case OPB_KNEIP_ORTHOGONAL:
+                    OPB_P3P_LOOP(op_p3p_kneip_orthogonal(fm, &g, R, t))
+                    break;
+                default:
+                    OPB_P3P_LOOP(op_p3p_kneip_square(fm, a, R, t))
+                    break;
+                }
+                t1 = op_bench_now_ns();
+                res[r * K + k] = (t1 - t0) / ((double)M * (double)reps);
+            }
+        }
+        Py_END_ALLOW_THREADS
+        Py_DECREF(fa);
+        Py_DECREF(Pa);
+        Py_DECREF(sa);
+        return Py_BuildValue("Nd", (PyObject *)out, chk);
+    }
+fail:
+    Py_XDECREF(fa);
+    Py_XDECREF(Pa);
+    Py_XDECREF(sa);
+    Py_XDECREF(out);
+    return NULL;
+}
+#endif /* OP_BENCH_HAVE_P3P */
+
+#ifdef OP_BENCH_HAVE_OLAE
+PyDoc_STRVAR(bench_olae_doc,
+"bench_olae(body, cam, reps, rounds) -> (ns, checksum)\n\n"
+"body (N, 3), cam (M, N, 3) float64.  Alternates general OLAE (column 0) and\n"
+"tailored OLAE on the target precomputed once from `body` (column 1); each\n"
+"problem is solved `reps` times in a row; ns per solve, shape (rounds, 2).");
+
+static PyObject *bench_olae(PyObject *self, PyObject *args)
+{
+    PyObject *bo, *co;
+    Py_ssize_t reps, rounds;
+    npy_intp tail3[1] = {3}, tailn3[2] = {-1, 3};
+    PyArrayObject *ba = NULL, *ca = NULL, *out = NULL;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOnn", &bo, &co, &reps, &rounds)) return NULL;
+    if (reps < 1 || rounds < 1) {
+        PyErr_SetString(PyExc_ValueError, "reps and rounds must be >= 1");
+        return NULL;
+    }
+    ba = op_bench_array(bo, 2, tail3, "body");
+    ca = ba ? op_bench_array(co, 3, tailn3, "cam") : NULL;
+    if (!ca) goto fail;
+    if (PyArray_DIM(ca, 1) != PyArray_DIM(ba, 0)) {
+        PyErr_SetString(PyExc_ValueError, "cam must be (M, N, 3) with body's N");
+        goto fail;
+    }
+    {
+        const int N = (int)PyArray_DIM(ba, 0);
+        const npy_intp M = PyArray_DIM(ca, 0);
+        const double *body = (const double *)PyArray_DATA(ba);
+        const double *cam = (const double *)PyArray_DATA(ca);
+        npy_intp dims[2];
+        double *res, chk = 0.0;
+        op_olae_target tg;
+        Py_ssize_t r;
+        if (!op_olae_target_init(&tg, body, NULL, N)) {
+            PyErr_SetString(PyExc_ValueError, "body points unusable for the tailored OLAE");
+            goto fail;
+        }
+        dims[0] = (npy_intp)rounds;
+        dims[1] = 2;
+        out = (PyArrayObject *)PyArray_SimpleNew(2, dims, NPY_DOUBLE);
+        if (!out) goto fail;
+        res = (double *)PyArray_DATA(out);
+        Py_BEGIN_ALLOW_THREADS
+        for (r = 0; r < rounds; r++) {
+            int k;
+            for (k = 0; k < 2; k++) {
+                double R[9], t[3], t0, t1;
+                npy_intp m;
+                Py_ssize_t rep;
+                t0 = op_bench_now_ns();
+                if (k == 0) {
+                    for (m = 0; m < M; m++)
+                        for (rep = 0; rep < reps; rep++)
+                            chk += op_olae(body, cam + 3 * N * m, NULL, N, R, t) + t[0];
+                } else {
+                    for (m = 0; m < M; m++)
+                        for (rep = 0; rep < reps; rep++)
+                            chk += op_olae_tailored(&tg, cam + 3 * N * m, R, t) + t[0];
+                }
+                t1 = op_bench_now_ns();
+                res[r * 2 + k] = (t1 - t0) / ((double)M * (double)reps);
+            }
+        }
+        Py_END_ALLOW_THREADS
+        Py_DECREF(ba);
+        Py_DECREF(ca);
+        return Py_BuildValue("Nd", (PyObject *)out, chk);
+    }
+fail:
+    Py_XDECREF(ba);
+    Py_XDECREF(ca);
+    Py_XDECREF(out);
+    return NULL;
+}
+#endif /* OP_BENCH_HAVE_OLAE */
+
+/* ===== end section: bench ===== */
+
 static PyMethodDef core_methods[] = {
     /* ----- methods: P3P ----- */
     /* ----- methods: OLAE and pose ----- */
+    /* ----- methods: bench ----- */
+#ifdef OP_BENCH_HAVE_P3P
+    {"bench_p3p", bench_p3p, METH_VARARGS, bench_p3p_doc},
+#endif
+#ifdef OP_BENCH_HAVE_OLAE
+    {"bench_olae", bench_olae, METH_VARARGS, bench_olae_doc},
+#endif
     {NULL, NULL, 0, NULL}
 };
 
