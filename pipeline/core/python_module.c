@@ -19,6 +19,203 @@
 /* ===== end section: P3P ===== */
 
 /* ===== section: OLAE and pose ===== */
+/*
+ * OLAE (pipeline/olae.py) and the pose stage (pipeline/solve.py).  Arrays
+ * arrive C-contiguous float64 from the Python side; the batch is the product
+ * of the leading dimensions and the loops run here, without the GIL.
+ * Precomputed per-target structs travel as bytes objects (the struct's raw
+ * memory, made here and only read here).
+ */
+#include "olae.h"
+
+/* float64 C-contiguous array with ndim >= min_nd whose trailing dims match tail (-1: any) */
+static PyArrayObject *op_olae_array(PyObject *obj, int min_nd, int ntail, const npy_intp *tail,
+                                    const char *what)
+{
+    PyArrayObject *arr = (PyArrayObject *)PyArray_FROMANY(obj, NPY_DOUBLE, 0, 0, NPY_ARRAY_IN_ARRAY);
+    int d, nd;
+    if (!arr) return NULL;
+    nd = PyArray_NDIM(arr);
+    if (nd < min_nd) {
+        PyErr_Format(PyExc_ValueError, "%s: expected at least %d dimensions, got %d", what, min_nd, nd);
+        Py_DECREF(arr);
+        return NULL;
+    }
+    for (d = 0; d < ntail; d++) {
+        if (tail[d] >= 0 && PyArray_DIM(arr, nd - ntail + d) != tail[d]) {
+            PyErr_Format(PyExc_ValueError, "%s: wrong size of dimension %d", what, nd - ntail + d);
+            Py_DECREF(arr);
+            return NULL;
+        }
+    }
+    return arr;
+}
+
+PyDoc_STRVAR(core_olae_doc,
+"olae(body (M,N,3), cam (M,N,3), weights (M,N) or None, prior (M,3,3) or None) -> (R (M,3,3), t (M,3))\n\n"
+"General OLAE per problem; failed problems are NaN.");
+
+static PyObject *core_olae(PyObject *self, PyObject *args)
+{
+    PyObject *bo, *co, *wo, *po;
+    PyArrayObject *ba = NULL, *ca = NULL, *wa = NULL, *pa = NULL, *Ra = NULL, *ta = NULL;
+    npy_intp tailn3[2] = {-1, 3}, tail33[2] = {3, 3}, dims[3];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOO", &bo, &co, &wo, &po)) return NULL;
+    ba = op_olae_array(bo, 3, 2, tailn3, "body");
+    ca = ba ? op_olae_array(co, 3, 2, tailn3, "cam") : NULL;
+    if (!ca) goto fail;
+    if (PyArray_NDIM(ba) != 3 || PyArray_NDIM(ca) != 3 || PyArray_DIM(ba, 0) != PyArray_DIM(ca, 0) ||
+        PyArray_DIM(ba, 1) != PyArray_DIM(ca, 1)) {
+        PyErr_SetString(PyExc_ValueError, "body and cam must both be (M, N, 3)");
+        goto fail;
+    }
+    if (wo != Py_None) {
+        wa = (PyArrayObject *)PyArray_FROMANY(wo, NPY_DOUBLE, 2, 2, NPY_ARRAY_IN_ARRAY);
+        if (!wa) goto fail;
+        if (PyArray_DIM(wa, 0) != PyArray_DIM(ba, 0) || PyArray_DIM(wa, 1) != PyArray_DIM(ba, 1)) {
+            PyErr_SetString(PyExc_ValueError, "weights must be (M, N)");
+            goto fail;
+        }
+    }
+    if (po != Py_None) {
+        pa = op_olae_array(po, 3, 2, tail33, "prior");
+        if (!pa) goto fail;
+        if (PyArray_NDIM(pa) != 3 || PyArray_DIM(pa, 0) != PyArray_DIM(ba, 0)) {
+            PyErr_SetString(PyExc_ValueError, "prior must be (M, 3, 3)");
+            goto fail;
+        }
+    }
+    dims[0] = PyArray_DIM(ba, 0);
+    dims[1] = 3;
+    dims[2] = 3;
+    Ra = (PyArrayObject *)PyArray_SimpleNew(3, dims, NPY_DOUBLE);
+    ta = Ra ? (PyArrayObject *)PyArray_SimpleNew(2, dims, NPY_DOUBLE) : NULL;
+    if (!ta) goto fail;
+    {
+        const npy_intp M = dims[0];
+        const int N = (int)PyArray_DIM(ba, 1);
+        const double *b = (const double *)PyArray_DATA(ba), *c = (const double *)PyArray_DATA(ca);
+        const double *w = wa ? (const double *)PyArray_DATA(wa) : NULL;
+        const double *p = pa ? (const double *)PyArray_DATA(pa) : NULL;
+        double *R = (double *)PyArray_DATA(Ra), *t = (double *)PyArray_DATA(ta);
+        npy_intp m;
+        Py_BEGIN_ALLOW_THREADS
+        for (m = 0; m < M; m++) {
+            const npy_intp o = (npy_intp)3 * N * m;
+            if (p)
+                op_olae_prior(b + o, c + o, w ? w + N * m : NULL, N, p + 9 * m, R + 9 * m, t + 3 * m);
+            else
+                op_olae(b + o, c + o, w ? w + N * m : NULL, N, R + 9 * m, t + 3 * m);
+        }
+        Py_END_ALLOW_THREADS
+    }
+    Py_DECREF(ba);
+    Py_DECREF(ca);
+    Py_XDECREF(wa);
+    Py_XDECREF(pa);
+    return Py_BuildValue("NN", (PyObject *)Ra, (PyObject *)ta);
+fail:
+    Py_XDECREF(ba);
+    Py_XDECREF(ca);
+    Py_XDECREF(wa);
+    Py_XDECREF(pa);
+    Py_XDECREF(Ra);
+    Py_XDECREF(ta);
+    return NULL;
+}
+
+PyDoc_STRVAR(core_olae_target_init_doc,
+"olae_target_init(body (N,3), weights (N,)) -> bytes: the precomputed op_olae_target.");
+
+static PyObject *core_olae_target_init(PyObject *self, PyObject *args)
+{
+    PyObject *bo, *wo, *out = NULL;
+    PyArrayObject *ba = NULL, *wa = NULL;
+    npy_intp tailn3[2] = {-1, 3};
+    op_olae_target tg;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OO", &bo, &wo)) return NULL;
+    ba = op_olae_array(bo, 2, 2, tailn3, "body");
+    wa = ba ? (PyArrayObject *)PyArray_FROMANY(wo, NPY_DOUBLE, 1, 1, NPY_ARRAY_IN_ARRAY) : NULL;
+    if (!wa) goto done;
+    if (PyArray_NDIM(ba) != 2 || PyArray_DIM(wa, 0) != PyArray_DIM(ba, 0)) {
+        PyErr_SetString(PyExc_ValueError, "body (N, 3) and weights (N,)");
+        goto done;
+    }
+    if (!op_olae_target_init(&tg, (const double *)PyArray_DATA(ba), (const double *)PyArray_DATA(wa),
+                             (int)PyArray_DIM(ba, 0))) {
+        PyErr_Format(PyExc_ValueError, "OLAE target: need 3..%d finite, non-collinear points",
+                     OP_OLAE_MAX_POINTS);
+        goto done;
+    }
+    out = PyBytes_FromStringAndSize((const char *)&tg, (Py_ssize_t)sizeof tg);
+done:
+    Py_XDECREF(ba);
+    Py_XDECREF(wa);
+    return out;
+}
+
+PyDoc_STRVAR(core_olae_tailored_doc,
+"olae_tailored(target bytes, cam (M,N,3), prior (M,3,3) or None) -> (R (M,3,3), t (M,3))");
+
+static PyObject *core_olae_tailored(PyObject *self, PyObject *args)
+{
+    PyObject *co, *po;
+    Py_buffer tb;
+    PyArrayObject *ca = NULL, *pa = NULL, *Ra = NULL, *ta = NULL;
+    npy_intp tailn3[2] = {-1, 3}, tail33[2] = {3, 3}, dims[3];
+    op_olae_target tg;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*OO", &tb, &co, &po)) return NULL;
+    if (tb.len != (Py_ssize_t)sizeof tg) {
+        PyBuffer_Release(&tb);
+        PyErr_SetString(PyExc_ValueError, "not an OLAE target blob");
+        return NULL;
+    }
+    memcpy(&tg, tb.buf, sizeof tg);
+    PyBuffer_Release(&tb);
+    ca = op_olae_array(co, 3, 2, tailn3, "cam");
+    if (!ca) goto fail;
+    if (PyArray_NDIM(ca) != 3 || PyArray_DIM(ca, 1) != tg.n) {
+        PyErr_SetString(PyExc_ValueError, "cam must be (M, N, 3) with the target's N");
+        goto fail;
+    }
+    if (po != Py_None) {
+        pa = op_olae_array(po, 3, 2, tail33, "prior");
+        if (!pa) goto fail;
+        if (PyArray_NDIM(pa) != 3 || PyArray_DIM(pa, 0) != PyArray_DIM(ca, 0)) {
+            PyErr_SetString(PyExc_ValueError, "prior must be (M, 3, 3)");
+            goto fail;
+        }
+    }
+    dims[0] = PyArray_DIM(ca, 0);
+    dims[1] = 3;
+    dims[2] = 3;
+    Ra = (PyArrayObject *)PyArray_SimpleNew(3, dims, NPY_DOUBLE);
+    ta = Ra ? (PyArrayObject *)PyArray_SimpleNew(2, dims, NPY_DOUBLE) : NULL;
+    if (!ta) goto fail;
+    {
+        const npy_intp M = dims[0];
+        const double *c = (const double *)PyArray_DATA(ca);
+        const double *p = pa ? (const double *)PyArray_DATA(pa) : NULL;
+        double *R = (double *)PyArray_DATA(Ra), *t = (double *)PyArray_DATA(ta);
+        npy_intp m;
+        Py_BEGIN_ALLOW_THREADS
+        for (m = 0; m < M; m++)
+            op_olae_tailored_prior(&tg, c + (npy_intp)3 * tg.n * m, p ? p + 9 * m : NULL, R + 9 * m, t + 3 * m);
+        Py_END_ALLOW_THREADS
+    }
+    Py_DECREF(ca);
+    Py_XDECREF(pa);
+    return Py_BuildValue("NN", (PyObject *)Ra, (PyObject *)ta);
+fail:
+    Py_XDECREF(ca);
+    Py_XDECREF(pa);
+    Py_XDECREF(Ra);
+    Py_XDECREF(ta);
+    return NULL;
+}
 
 /* ===== end section: OLAE and pose ===== */
 
@@ -278,6 +475,9 @@ fail:
 static PyMethodDef core_methods[] = {
     /* ----- methods: P3P ----- */
     /* ----- methods: OLAE and pose ----- */
+    {"olae", core_olae, METH_VARARGS, core_olae_doc},
+    {"olae_target_init", core_olae_target_init, METH_VARARGS, core_olae_target_init_doc},
+    {"olae_tailored", core_olae_tailored, METH_VARARGS, core_olae_tailored_doc},
     /* ----- methods: bench ----- */
 #ifdef OP_BENCH_HAVE_P3P
     {"bench_p3p", bench_p3p, METH_VARARGS, bench_p3p_doc},

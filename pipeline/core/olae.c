@@ -1,0 +1,263 @@
+/* OLAE point-cloud attitude + translation; see olae.h for the method. */
+#include "olae.h"
+
+#include <math.h>
+
+/* relative rank tests: collinear/coincident point sets and singular normal matrices */
+#define OLAE_COLLINEAR_TOL 1e-10
+#define OLAE_SINGULAR_TOL 1e-15
+/* |g|^2 above which the body frame is not trusted (theta > 120 degrees) */
+#define OLAE_GG_SWITCH 3.0
+
+void op_olae_nan(double R[9], double t[3])
+{
+    int i;
+    double nan = NAN;
+    for (i = 0; i < 9; ++i) R[i] = nan;
+    for (i = 0; i < 3; ++i) t[i] = nan;
+}
+
+/* 1 if the symmetric scatter matrix S spans at least a plane (not collinear, not coincident) */
+static int spans_plane(const double S[9])
+{
+    double tr = S[0] + S[4] + S[8];
+    double i2 = S[0] * S[4] - S[1] * S[3] + S[0] * S[8] - S[2] * S[6] + S[4] * S[8] - S[5] * S[7];
+    return (tr > 0.0) && (i2 > OLAE_COLLINEAR_TOL * tr * tr) && isfinite(tr) && isfinite(i2);
+}
+
+/* Solve in the frame with signs f (body turned by F = diag(f)); R_out = R_F F.
+ * Returns |g|^2 (inf if the normal matrix is singular or anything non-finite). */
+static double solve_frame(const double A[9], const double B[9], const double C[9],
+                          const double f[3], double Rout[9])
+{
+    double CF[9], S[9], M[9], rhs[3], g[3];
+    double trS, a00, a01, a02, a11, a12, a22, det, trM, gg, inv, gx, gy, gz;
+    int r, c;
+    for (r = 0; r < 3; ++r)
+        for (c = 0; c < 3; ++c) CF[3 * r + c] = C[3 * r + c] * f[c];
+    for (r = 0; r < 3; ++r)
+        for (c = 0; c < 3; ++c)
+            S[3 * r + c] = A[3 * r + c] + B[3 * r + c] * f[r] * f[c] + CF[3 * r + c] + CF[3 * c + r];
+    trS = S[0] + S[4] + S[8];
+    /* H^T H = sum |s|^2 I - s s^T */
+    for (r = 0; r < 9; ++r) M[r] = -S[r];
+    M[0] += trS;
+    M[4] += trS;
+    M[8] += trS;
+    /* H^T y = sum (q' - Fq) x (q' + Fq) = 2 sum q' x (F q) */
+    rhs[0] = 2.0 * (CF[5] - CF[7]);
+    rhs[1] = 2.0 * (CF[6] - CF[2]);
+    rhs[2] = 2.0 * (CF[1] - CF[3]);
+    /* closed-form inverse of the symmetric 3x3 normal matrix */
+    a00 = M[4] * M[8] - M[5] * M[5];
+    a01 = M[2] * M[5] - M[1] * M[8];
+    a02 = M[1] * M[5] - M[2] * M[4];
+    a11 = M[0] * M[8] - M[2] * M[2];
+    a12 = M[1] * M[2] - M[0] * M[5];
+    a22 = M[0] * M[4] - M[1] * M[1];
+    det = M[0] * a00 + M[1] * a01 + M[2] * a02;
+    trM = M[0] + M[4] + M[8];
+    if (!(det > OLAE_SINGULAR_TOL * trM * trM * trM) || !isfinite(det)) return INFINITY;
+    inv = 1.0 / det;
+    g[0] = (a00 * rhs[0] + a01 * rhs[1] + a02 * rhs[2]) * inv;
+    g[1] = (a01 * rhs[0] + a11 * rhs[1] + a12 * rhs[2]) * inv;
+    g[2] = (a02 * rhs[0] + a12 * rhs[1] + a22 * rhs[2]) * inv;
+    gg = g[0] * g[0] + g[1] * g[1] + g[2] * g[2];
+    if (!isfinite(gg)) return INFINITY;
+    /* Cayley: (I + G)^-1 (I - G) = ((1 - g.g) I + 2 g g^T - 2 [g]x) / (1 + g.g) */
+    inv = 1.0 / (1.0 + gg);
+    gx = g[0];
+    gy = g[1];
+    gz = g[2];
+    Rout[0] = (1.0 - gg + 2.0 * gx * gx) * inv;
+    Rout[1] = (2.0 * gx * gy + 2.0 * gz) * inv;
+    Rout[2] = (2.0 * gx * gz - 2.0 * gy) * inv;
+    Rout[3] = (2.0 * gy * gx - 2.0 * gz) * inv;
+    Rout[4] = (1.0 - gg + 2.0 * gy * gy) * inv;
+    Rout[5] = (2.0 * gy * gz + 2.0 * gx) * inv;
+    Rout[6] = (2.0 * gz * gx + 2.0 * gy) * inv;
+    Rout[7] = (2.0 * gz * gy - 2.0 * gx) * inv;
+    Rout[8] = (1.0 - gg + 2.0 * gz * gz) * inv;
+    for (r = 0; r < 3; ++r)
+        for (c = 0; c < 3; ++c) Rout[3 * r + c] *= f[c];
+    return gg;
+}
+
+int op_olae_from_moments(const double A_in[9], const double B[9], const double C_in[9],
+                         const double cbody[3], const double ccam[3], const double *R0,
+                         double R[9], double t[3])
+{
+    static const double frames[4][3] = {{1, 1, 1}, {1, -1, -1}, {-1, 1, -1}, {-1, -1, 1}};
+    double A[9], C[9], Rf[9], Rbest[9], best, gg;
+    int r, c, k, m;
+    if (!spans_plane(B) || !spans_plane(A_in)) {
+        op_olae_nan(R, t);
+        return 0;
+    }
+    if (R0) {
+        /* solve R0^T q' = R'' q:  A'' = R0^T A R0, C'' = R0^T C */
+        double T[9];
+        for (r = 0; r < 3; ++r)
+            for (c = 0; c < 3; ++c) {
+                T[3 * r + c] = R0[r] * A_in[c] + R0[3 + r] * A_in[3 + c] + R0[6 + r] * A_in[6 + c];
+                C[3 * r + c] = R0[r] * C_in[c] + R0[3 + r] * C_in[3 + c] + R0[6 + r] * C_in[6 + c];
+            }
+        for (r = 0; r < 3; ++r)
+            for (c = 0; c < 3; ++c)
+                A[3 * r + c] = T[3 * r] * R0[c] + T[3 * r + 1] * R0[3 + c] + T[3 * r + 2] * R0[6 + c];
+    } else {
+        for (k = 0; k < 9; ++k) {
+            A[k] = A_in[k];
+            C[k] = C_in[k];
+        }
+    }
+    best = solve_frame(A, B, C, frames[0], Rbest);
+    if (!(best <= OLAE_GG_SWITCH)) {
+        for (m = 1; m < 4; ++m) {
+            gg = solve_frame(A, B, C, frames[m], Rf);
+            if (gg < best) {
+                best = gg;
+                for (k = 0; k < 9; ++k) Rbest[k] = Rf[k];
+            }
+        }
+    }
+    if (!isfinite(best)) {
+        op_olae_nan(R, t);
+        return 0;
+    }
+    if (R0) {
+        for (r = 0; r < 3; ++r)
+            for (c = 0; c < 3; ++c)
+                R[3 * r + c] = R0[3 * r] * Rbest[c] + R0[3 * r + 1] * Rbest[3 + c] + R0[3 * r + 2] * Rbest[6 + c];
+    } else {
+        for (k = 0; k < 9; ++k) R[k] = Rbest[k];
+    }
+    for (r = 0; r < 3; ++r)
+        t[r] = ccam[r] - (R[3 * r] * cbody[0] + R[3 * r + 1] * cbody[1] + R[3 * r + 2] * cbody[2]);
+    for (k = 0; k < 3; ++k)
+        if (!isfinite(t[k])) {
+            op_olae_nan(R, t);
+            return 0;
+        }
+    return 1;
+}
+
+/* weighted centroid; returns the weight sum (<= 0 or NaN: unusable) and the count of w > 0 */
+static double centroid(const double *p, const double *w, int n, double c[3], int *npos)
+{
+    double ws = 0.0, wi;
+    int i, k;
+    c[0] = c[1] = c[2] = 0.0;
+    *npos = 0;
+    for (i = 0; i < n; ++i) {
+        wi = w ? w[i] : 1.0;
+        if (!(wi >= 0.0) || !isfinite(wi)) return NAN;
+        if (wi > 0.0) ++*npos;
+        for (k = 0; k < 3; ++k) c[k] += wi * p[3 * i + k];
+        ws += wi;
+    }
+    if (!(ws > 0.0)) return NAN;
+    for (k = 0; k < 3; ++k) c[k] /= ws;
+    return ws;
+}
+
+static int general(const double *body, const double *cam, const double *w, int n,
+                   const double *R0, double R[9], double t[3])
+{
+    double cb[3], cc[3], A[9] = {0}, B[9] = {0}, C[9] = {0}, q[3], qc[3], wi, wq;
+    int i, r, c, np1, np2;
+    if (n < 3 || !body || !cam) {
+        op_olae_nan(R, t);
+        return 0;
+    }
+    if (!(centroid(body, w, n, cb, &np1) > 0.0) || !(centroid(cam, w, n, cc, &np2) > 0.0) || np1 < 3) {
+        op_olae_nan(R, t);
+        return 0;
+    }
+    for (i = 0; i < n; ++i) {
+        wi = w ? w[i] : 1.0;
+        if (wi == 0.0) continue;
+        for (r = 0; r < 3; ++r) {
+            q[r] = body[3 * i + r] - cb[r];
+            qc[r] = cam[3 * i + r] - cc[r];
+        }
+        for (r = 0; r < 3; ++r) {
+            wq = wi * qc[r];
+            for (c = 0; c < 3; ++c) {
+                A[3 * r + c] += wq * qc[c];
+                C[3 * r + c] += wq * q[c];
+                B[3 * r + c] += wi * q[r] * q[c];
+            }
+        }
+    }
+    return op_olae_from_moments(A, B, C, cb, cc, R0, R, t);
+}
+
+int op_olae(const double *body, const double *cam, const double *w, int n, double R[9], double t[3])
+{
+    return general(body, cam, w, n, 0, R, t);
+}
+
+int op_olae_prior(const double *body, const double *cam, const double *w, int n,
+                  const double R0[9], double R[9], double t[3])
+{
+    return general(body, cam, w, n, R0, R, t);
+}
+
+int op_olae_target_init(op_olae_target *tg, const double *body, const double *w, int n)
+{
+    int i, r, c, np;
+    double ws;
+    tg->ok = 0;
+    tg->n = 0;
+    if (n < 3 || n > OP_OLAE_MAX_POINTS || !body) return 0;
+    ws = centroid(body, w, n, tg->centroid, &np);
+    if (!(ws > 0.0) || np < 3) return 0;
+    tg->n = n;
+    tg->wsum = ws;
+    for (r = 0; r < 9; ++r) tg->B[r] = 0.0;
+    for (i = 0; i < n; ++i) {
+        tg->w[i] = w ? w[i] : 1.0;
+        for (r = 0; r < 3; ++r) tg->q[3 * i + r] = body[3 * i + r] - tg->centroid[r];
+        for (r = 0; r < 3; ++r)
+            for (c = 0; c < 3; ++c) tg->B[3 * r + c] += tg->w[i] * tg->q[3 * i + r] * tg->q[3 * i + c];
+    }
+    if (!spans_plane(tg->B)) return 0;
+    tg->ok = 1;
+    return 1;
+}
+
+int op_olae_tailored_prior(const op_olae_target *tg, const double *cam, const double *R0,
+                           double R[9], double t[3])
+{
+    double cc[3] = {0, 0, 0}, A[9] = {0}, C[9] = {0}, qc[3], wi, wq, inv;
+    const double *q;
+    int i, r, c, n;
+    if (!tg || !tg->ok || !cam) {
+        op_olae_nan(R, t);
+        return 0;
+    }
+    n = tg->n;
+    for (i = 0; i < n; ++i)
+        for (r = 0; r < 3; ++r) cc[r] += tg->w[i] * cam[3 * i + r];
+    inv = 1.0 / tg->wsum;
+    for (r = 0; r < 3; ++r) cc[r] *= inv;
+    for (i = 0; i < n; ++i) {
+        wi = tg->w[i];
+        q = tg->q + 3 * i;
+        for (r = 0; r < 3; ++r) qc[r] = cam[3 * i + r] - cc[r];
+        for (r = 0; r < 3; ++r) {
+            wq = wi * qc[r];
+            for (c = 0; c < 3; ++c) {
+                A[3 * r + c] += wq * qc[c];
+                C[3 * r + c] += wq * q[c];
+            }
+        }
+    }
+    return op_olae_from_moments(A, tg->B, C, tg->centroid, cc, R0, R, t);
+}
+
+int op_olae_tailored(const op_olae_target *tg, const double *cam, double R[9], double t[3])
+{
+    return op_olae_tailored_prior(tg, cam, 0, R, t);
+}
