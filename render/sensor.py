@@ -1,0 +1,50 @@
+"""The sensor: exposure, shot and read noise, saturation, quantisation to 8 or 16 bits.
+
+Signals are in *full-scale units* (1.0 = saturation).  With ``full_well``
+electrons at full scale, shot noise has standard deviation
+``sqrt(signal / full_well)`` (Gaussian approximation of Poisson, exact enough
+above a few electrons and much faster), read noise ``read_noise_dn / 255``
+(given in 8-bit DN whatever the output depth).  Then clip to [0, 1] and
+quantise: ``round(x * (2**bits - 1))``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Sensor:
+    exposure: float = 1.0  # multiplies every light source (body, emitters, stars, Earth)
+    read_noise_dn: float = 0.5  # read noise, 8-bit DN; 0 with full_well 0 = noiseless
+    full_well: float = 4000.0  # electrons at full scale; 0 disables shot noise
+    bit_depth: int = 8
+
+    def __post_init__(self):
+        if self.bit_depth not in (8, 16):
+            raise ValueError(f"bit depth must be 8 or 16, got {self.bit_depth}")
+        if self.exposure < 0 or self.read_noise_dn < 0 or self.full_well < 0:
+            raise ValueError("exposure, noise and full well must be >= 0")
+
+    @property
+    def noiseless(self) -> bool:
+        return self.read_noise_dn == 0 and self.full_well == 0
+
+    @property
+    def max_value(self) -> int:
+        return (1 << self.bit_depth) - 1
+
+    def capture(self, signal: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Signal (already multiplied by the exposure) -> uint8 / uint16 image, same shape."""
+        x = np.asarray(signal, dtype=np.float32)
+        if not self.noiseless:
+            var = np.full(x.shape, np.float32((self.read_noise_dn / 255.0) ** 2), dtype=np.float32)
+            if self.full_well > 0:
+                var += np.maximum(x, 0) * np.float32(1.0 / self.full_well)
+            noise = rng.standard_normal(x.shape, dtype=np.float32)
+            x = x + noise * np.sqrt(var)
+        np.clip(x, 0.0, 1.0, out=x)
+        x *= np.float32(self.max_value)
+        x += np.float32(0.5)
+        return x.astype(np.uint8 if self.bit_depth == 8 else np.uint16)
