@@ -217,6 +217,150 @@ fail:
     return NULL;
 }
 
+
+/* ----- pose stage (pipeline/solve.py); compiled once pose.c and the P3P core have landed ----- */
+#if defined(__has_include)
+#  if __has_include("pose.h") && __has_include("pose.c") && __has_include("p3p.h")
+#    include "pose.h"
+#    define OP_HAVE_POSE 1
+#  endif
+#endif
+
+#ifdef OP_HAVE_POSE
+PyDoc_STRVAR(core_pose_target_init_doc,
+"pose_target_init(P (N,3), ijk (T,3) intc, a (T,), b (T,), R_bc (T,3,3), t_bc (T,3)) -> float64 array\n\n"
+"The op_pose_target struct, precomputed once per target, in an aligned float64 array.");
+
+static PyObject *core_pose_target_init(PyObject *self, PyObject *args)
+{
+    PyObject *o[6];
+    PyArrayObject *A[6] = {NULL, NULL, NULL, NULL, NULL, NULL}, *out = NULL;
+    int k, types[6] = {NPY_DOUBLE, NPY_INT, NPY_DOUBLE, NPY_DOUBLE, NPY_DOUBLE, NPY_DOUBLE};
+    int nd[6] = {2, 2, 1, 1, 3, 2};
+    npy_intp T, dims[1];
+    op_pose_target tg;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5])) return NULL;
+    for (k = 0; k < 6; k++) {
+        A[k] = (PyArrayObject *)PyArray_FROMANY(o[k], types[k], nd[k], nd[k], NPY_ARRAY_IN_ARRAY);
+        if (!A[k]) goto done;
+    }
+    T = PyArray_DIM(A[1], 0);
+    if (PyArray_DIM(A[0], 1) != 3 || PyArray_DIM(A[1], 1) != 3 || PyArray_DIM(A[2], 0) != T ||
+        PyArray_DIM(A[3], 0) != T || PyArray_DIM(A[4], 0) != T || PyArray_DIM(A[4], 1) != 3 ||
+        PyArray_DIM(A[4], 2) != 3 || PyArray_DIM(A[5], 0) != T || PyArray_DIM(A[5], 1) != 3) {
+        PyErr_SetString(PyExc_ValueError, "pose_target_init: inconsistent shapes");
+        goto done;
+    }
+    if (!op_pose_target_init(&tg, (const double *)PyArray_DATA(A[0]), (int)PyArray_DIM(A[0], 0),
+                             (const int *)PyArray_DATA(A[1]), (const double *)PyArray_DATA(A[2]),
+                             (const double *)PyArray_DATA(A[3]), (const double *)PyArray_DATA(A[4]),
+                             (const double *)PyArray_DATA(A[5]), (int)T)) {
+        PyErr_Format(PyExc_ValueError,
+                     "pose target: need 4..%d finite emitters and at least one valid right-angle triple",
+                     OP_POSE_MAX_POINTS);
+        goto done;
+    }
+    dims[0] = (npy_intp)((sizeof tg + sizeof(double) - 1) / sizeof(double));
+    out = (PyArrayObject *)PyArray_ZEROS(1, dims, NPY_DOUBLE, 0);
+    if (out) memcpy(PyArray_DATA(out), &tg, sizeof tg);
+done:
+    for (k = 0; k < 6; k++) Py_XDECREF(A[k]);
+    return (PyObject *)out;
+}
+
+PyDoc_STRVAR(core_estimate_pose_doc,
+"estimate_pose(target, bearings (...,N,3) float64 C-contiguous, visible (...,N) uint8 or None, flags)\n"
+"-> (R (...,3,3), t (...,3), ok (...) bool, triple (...,3) intc, n_candidates (...) intc,\n"
+"    residual_rad (...), residuals_rad (...,N)).  flags: 1 = Gauss-Newton.");
+
+static PyObject *core_estimate_pose(PyObject *self, PyObject *args)
+{
+    PyObject *to, *fo, *vo;
+    int flags, nd, k;
+    PyArrayObject *fa = NULL, *va = NULL, *out[7] = {NULL, NULL, NULL, NULL, NULL, NULL, NULL};
+    const op_pose_target *tg;
+    npy_intp dims[NPY_MAXDIMS + 1], M = 1;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOi", &to, &fo, &vo, &flags)) return NULL;
+    if (!PyArray_Check(to) || PyArray_TYPE((PyArrayObject *)to) != NPY_DOUBLE ||
+        !PyArray_IS_C_CONTIGUOUS((PyArrayObject *)to) ||
+        PyArray_NBYTES((PyArrayObject *)to) < (npy_intp)sizeof(op_pose_target)) {
+        PyErr_SetString(PyExc_TypeError, "target: not a pose target (use pose_target_init)");
+        return NULL;
+    }
+    tg = (const op_pose_target *)PyArray_DATA((PyArrayObject *)to);
+    if (tg->n < 4 || tg->n > OP_POSE_MAX_POINTS || tg->ntriples < 1 || tg->ntriples > OP_POSE_MAX_TRIPLES) {
+        PyErr_SetString(PyExc_ValueError, "target: corrupt pose target");
+        return NULL;
+    }
+    fa = (PyArrayObject *)PyArray_FROMANY(fo, NPY_DOUBLE, 2, NPY_MAXDIMS, NPY_ARRAY_IN_ARRAY);
+    if (!fa) return NULL;
+    nd = PyArray_NDIM(fa);
+    if (PyArray_DIM(fa, nd - 1) != 3 || PyArray_DIM(fa, nd - 2) != tg->n) {
+        PyErr_Format(PyExc_ValueError, "bearings must have shape (..., %d, 3)", tg->n);
+        goto fail;
+    }
+    for (k = 0; k < nd - 2; k++) {
+        dims[k] = PyArray_DIM(fa, k);
+        M *= dims[k];
+    }
+    if (vo != Py_None) {
+        va = (PyArrayObject *)PyArray_FROMANY(vo, NPY_UINT8, 0, NPY_MAXDIMS, NPY_ARRAY_IN_ARRAY);
+        if (!va) goto fail;
+        if (PyArray_SIZE(va) != M * tg->n) {
+            PyErr_SetString(PyExc_ValueError, "visible must have shape (..., N) like the bearings");
+            goto fail;
+        }
+    }
+    /* R */
+    dims[nd - 2] = 3;
+    dims[nd - 1] = 3;
+    out[0] = (PyArrayObject *)PyArray_SimpleNew(nd, dims, NPY_DOUBLE);
+    /* t, triple */
+    out[1] = (PyArrayObject *)PyArray_SimpleNew(nd - 1, dims, NPY_DOUBLE);
+    out[3] = (PyArrayObject *)PyArray_SimpleNew(nd - 1, dims, NPY_INT);
+    /* ok, n_candidates, residual */
+    out[2] = (PyArrayObject *)PyArray_SimpleNew(nd - 2, dims, NPY_BOOL);
+    out[4] = (PyArrayObject *)PyArray_SimpleNew(nd - 2, dims, NPY_INT);
+    out[5] = (PyArrayObject *)PyArray_SimpleNew(nd - 2, dims, NPY_DOUBLE);
+    /* residuals */
+    dims[nd - 2] = tg->n;
+    out[6] = (PyArrayObject *)PyArray_SimpleNew(nd - 1, dims, NPY_DOUBLE);
+    for (k = 0; k < 7; k++)
+        if (!out[k]) goto fail;
+    {
+        const double *f = (const double *)PyArray_DATA(fa);
+        const unsigned char *v = va ? (const unsigned char *)PyArray_DATA(va) : NULL;
+        double *R = (double *)PyArray_DATA(out[0]), *t = (double *)PyArray_DATA(out[1]);
+        npy_bool *ok = (npy_bool *)PyArray_DATA(out[2]);
+        int *tri = (int *)PyArray_DATA(out[3]), *nc = (int *)PyArray_DATA(out[4]);
+        double *res = (double *)PyArray_DATA(out[5]), *resv = (double *)PyArray_DATA(out[6]);
+        const int n = tg->n;
+        npy_intp m;
+        if (M > 64) {
+            Py_BEGIN_ALLOW_THREADS
+            for (m = 0; m < M; m++)
+                ok[m] = (npy_bool)op_estimate_pose(tg, f + 3 * n * m, v ? v + n * m : NULL, flags, R + 9 * m,
+                                                   t + 3 * m, tri + 3 * m, nc + m, res + m, resv + n * m);
+            Py_END_ALLOW_THREADS
+        } else {
+            for (m = 0; m < M; m++)
+                ok[m] = (npy_bool)op_estimate_pose(tg, f + 3 * n * m, v ? v + n * m : NULL, flags, R + 9 * m,
+                                                   t + 3 * m, tri + 3 * m, nc + m, res + m, resv + n * m);
+        }
+    }
+    Py_DECREF(fa);
+    Py_XDECREF(va);
+    return Py_BuildValue("NNNNNNN", out[0], out[1], out[2], out[3], out[4], out[5], out[6]);
+fail:
+    Py_XDECREF(fa);
+    Py_XDECREF(va);
+    for (k = 0; k < 7; k++) Py_XDECREF(out[k]);
+    return NULL;
+}
+#endif /* OP_HAVE_POSE */
+
 /* ===== end section: OLAE and pose ===== */
 
 /* ===== section: bench ===== */
@@ -478,6 +622,10 @@ static PyMethodDef core_methods[] = {
     {"olae", core_olae, METH_VARARGS, core_olae_doc},
     {"olae_target_init", core_olae_target_init, METH_VARARGS, core_olae_target_init_doc},
     {"olae_tailored", core_olae_tailored, METH_VARARGS, core_olae_tailored_doc},
+#ifdef OP_HAVE_POSE
+    {"pose_target_init", core_pose_target_init, METH_VARARGS, core_pose_target_init_doc},
+    {"estimate_pose", core_estimate_pose, METH_VARARGS, core_estimate_pose_doc},
+#endif
     /* ----- methods: bench ----- */
 #ifdef OP_BENCH_HAVE_P3P
     {"bench_p3p", bench_p3p, METH_VARARGS, bench_p3p_doc},

@@ -1,0 +1,361 @@
+"""The pose stage: labelled bearings of a known target -> pose ``(R, t)``.
+
+``X_cam = R @ X_body + t``.  Per frame (thesis ch. IV-V, issue #2 item 6):
+
+1. **Seen emitters.**  Emitter ``i`` counts as seen when ``visible[i]`` is True
+   (or ``visible`` is None) and its bearing row has no NaN (a NaN row is the
+   documented "not seen" marker).  A seen row that is infinite or of norm
+   below 1e-12 makes the whole frame fail (corrupt data is never dropped
+   silently).  Bearings need not be unit: they are normalised.  Fewer than 4
+   seen emitters: the frame fails.
+2. **Triple choice.**  Among the target's right-angle triples ``(i, j, k)``
+   (``target.triples``, right angle at ``j``) with all three emitters seen, the
+   one with the largest ``|(b_j - b_i) x (b_k - b_i)|`` goes first: twice the
+   area of the bearing triangle on the unit sphere, large when the corner is
+   seen wide open and far from degenerate (collinear bearings give 0).  If its
+   P3P gives no candidate the next best is tried (at most 3 triples).  If no
+   right-angle triple is seen at all (4 alternate vertices of a box), the
+   general Kneip P3P runs on the seen triple of largest bearing-triangle area.
+3. **Tailored P3P** (``kneip_square`` when ``a == b``, ``kneip_orthogonal``
+   otherwise), each candidate mapped to the body frame through the triple's
+   precomputed canonical->body transform.
+4. **Disambiguation.**  The candidate with the smallest sum, over the other
+   seen emitters, of the squared chord ``|b_i - unit(R P_i + t)|^2`` (the
+   angular error; ``2 - 2 cos``) is kept.
+5. **OLAE** (ch. V.A generalised to every seen emitter): each seen emitter is
+   placed along its measured bearing at the depth nearest the P3P prediction,
+   ``p'_i = (X_i . b_i) b_i``, and OLAE fits ``(R, t)`` to all of them, solved
+   relative to the P3P rotation (so the CRP 180-degree singularity never arises).
+6. **Gauss-Newton** (``gauss_newton=True``): the ch. V.H optimal estimate,
+   least squares on the tangent-plane bearing error ``(b_i x X_i) / (b_i . X_i)``
+   (tangent of the angular error) over every seen emitter, at most 10 steps,
+   each kept only if it lowers the cost.
+7. **Diagnostics**: the angle between each seen bearing and ``R P_i + t`` and
+   their RMS.
+
+Failure (too few seen, no candidate, corrupt input): ``ok`` False, pose and
+residuals NaN, ``triple`` -1.
+
+``backend="c"`` runs ``op_estimate_pose`` (``pipeline/core/pose.c``) looping
+over the batch in C; ``backend="numpy"`` is the readable per-frame reference
+below, which agrees with it to 1e-9.  The per-target C struct (positions,
+triples, P3P geometry) is built once per :class:`~pipeline.target.Target`
+and cached on it, so treat a target as immutable once it has been used here.
+"""
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from .olae import olae
+
+#: limits of the C pose stage (OP_POSE_MAX_POINTS, OP_POSE_MAX_TRIPLES, OP_POSE_TRIPLE_TRIES, OP_POSE_GN_MAX_ITER)
+MAX_POINTS = 16
+MAX_TRIPLES = 64
+TRIPLE_TRIES = 3
+GN_MAX_ITER = 10
+_MIN_NORM = 1e-12
+
+
+@dataclass
+class PoseResult:
+    """Result of :func:`estimate_pose`, batch-first (``...`` = the bearings' batch shape).
+
+    R (..., 3, 3), t (..., 3): ``X_cam = R @ X_body + t``, NaN where not ok;
+    ok (...) bool; triple (..., 3) int emitter indices used by P3P (-1 if none);
+    n_candidates (...) int P3P candidates of that triple; residual_rad (...) RMS
+    angular residual over seen emitters; residuals_rad (..., N) per emitter, NaN
+    where not seen.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    ok: np.ndarray
+    triple: np.ndarray
+    n_candidates: np.ndarray
+    residual_rad: np.ndarray
+    residuals_rad: np.ndarray
+
+
+def _target_blob(target) -> bytes:
+    d = target.__dict__
+    blob = d.get("_orthopose_pose_blob")
+    if blob is None:
+        from . import _core
+
+        P = np.ascontiguousarray(target.positions, dtype=float)
+        _check_target(target, P)
+        tr = target.triples[:MAX_TRIPLES]
+        ijk = np.array([t.indices for t in tr], dtype=np.intc).reshape(-1, 3)
+        a = np.array([t.a for t in tr], dtype=float)
+        b = np.array([t.b for t in tr], dtype=float)
+        Rbc = np.array([t.R_body_canon for t in tr], dtype=float).reshape(-1, 3, 3)
+        tbc = np.array([t.t_body_canon for t in tr], dtype=float).reshape(-1, 3)
+        blob = _core.pose_target_init(P, ijk, a, b, np.ascontiguousarray(Rbc), np.ascontiguousarray(tbc))
+        d["_orthopose_pose_blob"] = blob
+    return blob
+
+
+def _check_target(target, P) -> None:
+    n = P.shape[0]
+    if not 4 <= n <= MAX_POINTS:
+        raise ValueError(f"target {target.name!r}: the pose stage takes 4..{MAX_POINTS} emitters, it has {n}")
+    if not target.triples:
+        raise ValueError(f"target {target.name!r} has no right-angle triple of emitters; the tailored P3P needs one")
+
+
+def estimate_pose(bearings, target, visible=None, *, gauss_newton: bool = False, backend: str = "c") -> PoseResult:
+    """Pose of ``target`` from labelled bearings.
+
+    Parameters
+    ----------
+    bearings : array_like (..., N, 3)
+        Camera-frame bearing of each of the target's N emitters, in target
+        order; a row with NaN means "not seen".  Need not be unit length.
+    target : pipeline.target.Target
+        4..16 emitters with at least one right-angle triple.
+    visible : array_like of bool (..., N), optional
+        False marks an emitter as not seen (broadcast against the batch).
+    gauss_newton : bool
+        Finish with Gauss-Newton on the bearing error (slower, optimal).
+    backend : "c" or "numpy"
+
+    Returns
+    -------
+    PoseResult
+    """
+    if backend == "numpy":
+        return _estimate_pose_np(bearings, target, visible, gauss_newton)
+    if backend != "c":
+        raise ValueError(f"backend must be 'c' or 'numpy', got {backend!r}")
+    blob = _target_blob(target)
+    f = bearings
+    if not (type(f) is np.ndarray and f.dtype == np.float64 and f.flags.c_contiguous):
+        f = _as_bearings(f)
+    n = len(target.emitters)
+    if f.ndim < 2 or f.shape[-1] != 3 or f.shape[-2] != n:
+        raise ValueError(f"bearings must have shape (..., {n}, 3) for target {target.name!r}, got {f.shape}")
+    vis = None
+    if visible is not None:
+        vis = _as_visible(visible, f.shape[:-1])
+    from . import _core
+
+    return PoseResult(*_core.estimate_pose(blob, f, vis, 1 if gauss_newton else 0))
+
+
+def _as_bearings(x) -> np.ndarray:
+    a = np.asarray(x)
+    if a.dtype == object or not (np.issubdtype(a.dtype, np.number) or a.dtype == bool):
+        raise TypeError(f"bearings must be a numeric array of shape (..., N, 3), got dtype {a.dtype}")
+    if np.iscomplexobj(a):
+        raise TypeError("bearings must be real")
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _as_visible(visible, shape) -> np.ndarray:
+    v = np.asarray(visible)
+    if v.dtype != bool and not np.issubdtype(v.dtype, np.integer):
+        raise TypeError(f"visible must be a bool array broadcastable to {shape}, got dtype {v.dtype}")
+    try:
+        v = np.broadcast_to(v, shape)
+    except ValueError:
+        raise ValueError(f"visible has shape {v.shape}, not broadcastable to {shape}") from None
+    return np.ascontiguousarray(v != 0, dtype=np.uint8)
+
+
+# ------------------------------------------------------------------ NumPy reference
+
+def _estimate_pose_np(bearings, target, visible, gauss_newton) -> PoseResult:
+    P = np.asarray(target.positions, dtype=float)
+    _check_target(target, P)
+    n = P.shape[0]
+    f = _as_bearings(bearings)
+    if f.ndim < 2 or f.shape[-1] != 3 or f.shape[-2] != n:
+        raise ValueError(f"bearings must have shape (..., {n}, 3) for target {target.name!r}, got {f.shape}")
+    batch = f.shape[:-2]
+    vis = np.ones(batch + (n,), dtype=bool) if visible is None else _as_visible(visible, batch + (n,)).astype(bool)
+    triples = target.triples[:MAX_TRIPLES]
+    F = f.reshape(-1, n, 3)
+    V = vis.reshape(-1, n)
+    M = F.shape[0]
+    R = np.full((M, 3, 3), np.nan)
+    t = np.full((M, 3), np.nan)
+    ok = np.zeros(M, dtype=bool)
+    tri = np.full((M, 3), -1, dtype=np.intc)
+    ncand = np.zeros(M, dtype=np.intc)
+    res = np.full(M, np.nan)
+    resv = np.full((M, n), np.nan)
+    for m in range(M):
+        out = _pose_one_np(P, triples, F[m], V[m], gauss_newton)
+        if out is not None:
+            R[m], t[m], tri[m], ncand[m], res[m], resv[m] = out
+            ok[m] = True
+        elif out is None:
+            ncand[m] = _pose_one_np.last_ncand
+    return PoseResult(R.reshape(batch + (3, 3)), t.reshape(batch + (3,)), ok.reshape(batch), tri.reshape(batch + (3,)),
+                      ncand.reshape(batch), res.reshape(batch), resv.reshape(batch + (n,)))
+
+
+def _pose_one_np(P, triples, f, vis, gauss_newton):
+    from . import p3p
+
+    _pose_one_np.last_ncand = 0
+    n = len(P)
+    seen = np.zeros(n, dtype=bool)
+    b = np.zeros((n, 3))
+    for i in range(n):
+        if not vis[i] or np.any(np.isnan(f[i])):
+            continue
+        nn = np.linalg.norm(f[i])
+        if not (nn >= _MIN_NORM) or not np.isfinite(nn):
+            return None
+        b[i] = f[i] / nn
+        seen[i] = True
+    if seen.sum() < 4:
+        return None
+    # triple choice: largest bearing-triangle area first (stable on ties)
+    scored = []
+    for m, tr in enumerate(triples):
+        i, j, k = tr.indices
+        if seen[i] and seen[j] and seen[k]:
+            c = np.cross(b[j] - b[i], b[k] - b[i])
+            scored.append((-float(c @ c), m))
+    scored.sort(key=lambda x: x[0])  # stable: equal scores keep target order
+    best = None
+    for _, m in scored[:TRIPLE_TRIES]:
+        tr = triples[m]
+        f9 = b[list(tr.indices)]
+        if abs(tr.a - tr.b) <= 1e-12 * abs(tr.a):
+            Rc, tc, ns = p3p.kneip_square(f9, tr.a, backend="numpy")
+        else:
+            Rc, tc, ns = p3p.kneip_orthogonal(f9, tr.a, tr.b, backend="numpy")
+        ns = int(ns)
+        if ns <= 0:
+            continue
+        others = [i for i in range(n) if seen[i] and i not in tr.indices]
+        best_sc = np.inf
+        for s in range(ns):
+            Rb = Rc[s] @ tr.R_body_canon.T
+            tb = tc[s] - Rb @ tr.t_body_canon
+            if not (np.all(np.isfinite(Rb)) and np.all(np.isfinite(tb))):
+                continue
+            X = P[others] @ Rb.T + tb
+            sc = float(np.sum(_chord2(b[others], X)))
+            if sc < best_sc:
+                best_sc, best = sc, (Rb, tb)
+        if best is not None:
+            used, ncand = tr.indices, ns
+            break
+    if best is None and not scored:
+        # no right-angle triple seen (e.g. 4 alternate vertices of a box): general Kneip P3P
+        # on the seen triple with the largest bearing-triangle area, in the body frame
+        gbest = None
+        idx = np.flatnonzero(seen)
+        for i, j, k in itertools.combinations(idx, 3):
+            c = np.cross(b[j] - b[i], b[k] - b[i])
+            sc = float(c @ c)
+            if gbest is None or sc > gbest[0]:
+                gbest = (sc, (int(i), int(j), int(k)))
+        ids = gbest[1]
+        Rc, tc, ns = p3p.kneip(b[list(ids)], P[list(ids)], backend="numpy")
+        ns = int(ns)
+        others = [i for i in range(n) if seen[i] and i not in ids]
+        best_sc = np.inf
+        for s in range(ns):
+            if not (np.all(np.isfinite(Rc[s])) and np.all(np.isfinite(tc[s]))):
+                continue
+            X = P[others] @ Rc[s].T + tc[s]
+            sc = float(np.sum(_chord2(b[others], X)))
+            if sc < best_sc:
+                best_sc, best = sc, (Rc[s], tc[s])
+        if best is not None:
+            used, ncand = ids, ns
+    if best is None:
+        return None
+    _pose_one_np.last_ncand = ncand
+    R0, t0 = best
+    # OLAE inputs: each seen emitter along its bearing at the depth nearest the P3P prediction
+    idx = np.flatnonzero(seen)
+    X = P[idx] @ R0.T + t0
+    r = np.sum(X * b[idx], axis=-1)
+    pc = r[:, None] * b[idx]
+    R, t = olae(P[idx], pc, prior=R0, backend="numpy")
+    if not np.all(np.isfinite(R)):
+        return None
+    if gauss_newton:
+        R, t = _gauss_newton_np(P[idx], b[idx], R, t)
+    X = P[idx] @ R.T + t
+    e = np.arctan2(np.linalg.norm(np.cross(b[idx], X), axis=-1), np.sum(b[idx] * X, axis=-1))
+    resv = np.full(n, np.nan)
+    resv[idx] = e
+    rms = float(np.sqrt(np.mean(e * e)))
+    if not np.isfinite(rms):
+        return None
+    return R, t, np.array(used), ncand, rms, resv
+
+
+_pose_one_np.last_ncand = 0
+
+
+def _chord2(b, X):
+    nx = np.linalg.norm(X, axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d = np.sum(b * X, axis=-1) / nx
+    return np.where((nx > 0) & np.isfinite(nx), 2.0 - 2.0 * d, 4.0)
+
+
+def _gn_cost(P, b, R, t):
+    X = P @ R.T + t
+    z = np.sum(b * X, axis=-1)
+    if not np.all(z > 0):
+        return np.inf
+    c = np.cross(b, X)
+    return float(np.sum(np.sum(c * c, axis=-1) / (z * z)))
+
+
+def _expm_so3(w):
+    th2 = float(w @ w)
+    th = np.sqrt(th2)
+    if th < 1e-8:
+        s, c = 1 - th2 / 6, 0.5 - th2 / 24
+    else:
+        s, c = np.sin(th) / th, (1 - np.cos(th)) / th2
+    W = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    return np.eye(3) + s * W + c * (W @ W)
+
+
+def _gauss_newton_np(P, b, R, t):
+    """Gauss-Newton on r_i = (b_i x X_i) / (b_i . X_i), X_i = R P_i + t; R <- exp([w]x) R, t <- t + dt."""
+    cost = _gn_cost(P, b, R, t)
+    for _ in range(GN_MAX_ITER):
+        if not np.isfinite(cost):
+            break
+        JtJ = np.zeros((6, 6))
+        Jtr = np.zeros(6)
+        for Pi, bi in zip(P, b):
+            Y = R @ Pi
+            X = Y + t
+            z = bi @ X
+            res = np.cross(bi, X) / z
+            Bx = np.array([[0, -bi[2], bi[1]], [bi[2], 0, -bi[0]], [-bi[1], bi[0], 0]])
+            D = (Bx - np.outer(res, bi)) / z
+            Yx = np.array([[0, -Y[2], Y[1]], [Y[2], 0, -Y[0]], [-Y[1], Y[0], 0]])
+            J = np.hstack([-D @ Yx, D])
+            JtJ += J.T @ J
+            Jtr += J.T @ res
+        try:
+            L = np.linalg.cholesky(JtJ)
+        except np.linalg.LinAlgError:
+            break
+        dx = np.linalg.solve(L.T, np.linalg.solve(L, -Jtr))
+        Rn = _expm_so3(dx[:3]) @ R
+        tn = t + dx[3:]
+        newcost = _gn_cost(P, b, Rn, tn)
+        if not newcost <= cost:
+            break
+        R, t, cost = Rn, tn, newcost
+        if float(dx[:3] @ dx[:3]) + float(dx[3:] @ dx[3:]) / (1 + float(t @ t)) < 1e-28:
+            break
+    return R, t
