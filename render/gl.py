@@ -96,6 +96,8 @@ def select_platform() -> str:
     if _chosen is not None:
         return _chosen
     user = os.environ.get("PYOPENGL_PLATFORM")
+    if user and os.environ.get("ORTHOPOSE_PLATFORM_DEFAULTED") == user and "OpenGL" not in sys.modules:
+        user = None  # our own default from render/__init__.py: probe it below
     if user:
         _chosen = user
         return user
