@@ -1,0 +1,464 @@
+/*
+ * Kneip P3P and its orthogonal-target variants (thesis ch. III.A.3 and IV).
+ * See p3p.h for the API.  pipeline/p3p.py holds a NumPy reference of the very
+ * same steps (checked against this file in tests/test_p3p.py).
+ *
+ * The steps, shared by every variant:
+ *  1. tau frame of eq. (3): tx = f1, tz = f1 x f2 / |f1 x f2|, ty = tz x tx;
+ *     f3 there is (x, y, z); b = cot(beta) = (f1 . f2) / |f1 x f2|.
+ *  2. quartic in cos(theta), Table 4, *homogenised*: every coefficient times
+ *     z^2 (phi1 = x/z, phi2 = y/z), so nothing is divided by z.
+ *  3. roots: Ferrari through the resolvent cubic (largest root, closed form +
+ *     Newton), stable quadratics, then two guarded Newton steps on the quartic.
+ *  4. per real root c = cos(theta) in [-1, 1]: cot(alpha) = num / den,
+ *     sin(alpha) = |den| / h, cos(alpha) = sgn(den) num / h, h = |(num, den)|;
+ *     depths l1 = |CP1| = d12 (b sin + cos)(alpha) (sine rule),
+ *     l2 = |CP2| = d12 sin(alpha) / sin(beta), l3 = |CP3| in the target frame
+ *     (needs sin(theta)^2 only: the sign of theta never matters).
+ *  5. Gauss-Newton on |l_i f_i - l_j f_j|^2 = d_ij^2 in the cancellation-free
+ *     form (l_i - l_j)^2 + l_i l_j |f_i - f_j|^2; a candidate whose relative
+ *     residual exceeds 1e-4 before polishing, or with a depth <= 0, is dropped.
+ *  6. pose from the camera-frame points X_i = l_i f_i: the target-frame axes
+ *     in the camera are ex = (X2 - X1) / d12, ey = (X3 - X1 - p1 ex) / p2,
+ *     ez = ex x ey; R = [ex ey ez] N, t = X1 - R P1.
+ */
+#include "p3p.h"
+
+#include <math.h>
+
+#define OP_UNIT_TOL 1e-6
+#define OP_DET_TOL 1e-12
+#define OP_COLLINEAR_TOL 1e-10
+#define OP_ACCEPT_TOL 1e-4
+#define OP_COS_TOL 1e-6
+
+/* camera-side quantities of one problem */
+typedef struct {
+    double x, y, z;        /* f3 in the tau frame */
+    double b, inv_s;       /* cot(beta), 1 / sin(beta) */
+    double g12, g23, g13;  /* |f_i - f_j|^2 */
+} op_tau;
+
+static double op_dot(const double *u, const double *v) { return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]; }
+
+static void op_cross(const double *u, const double *v, double *w)
+{
+    w[0] = u[1] * v[2] - u[2] * v[1];
+    w[1] = u[2] * v[0] - u[0] * v[2];
+    w[2] = u[0] * v[1] - u[1] * v[0];
+}
+
+static double op_dist2(const double *u, const double *v)
+{
+    const double d0 = u[0] - v[0], d1 = u[1] - v[1], d2 = u[2] - v[2];
+    return d0 * d0 + d1 * d1 + d2 * d2;
+}
+
+/* Step 1 with the bearing checks; 0 if the bearings are unusable. */
+static int op_tau_frame(const double f[9], op_tau *T)
+{
+    const double *f1 = f, *f2 = f + 3, *f3 = f + 6;
+    double w[3], tz[3], ty[3], det, inv_s;
+    /* unit to OP_UNIT_TOL; NaN and inf fail these comparisons too */
+    if (!(fabs(op_dot(f1, f1) - 1.0) <= OP_UNIT_TOL) || !(fabs(op_dot(f2, f2) - 1.0) <= OP_UNIT_TOL) ||
+        !(fabs(op_dot(f3, f3) - 1.0) <= OP_UNIT_TOL))
+        return 0;
+    op_cross(f1, f2, w);
+    det = op_dot(w, f3);
+    if (!(fabs(det) > OP_DET_TOL)) return 0; /* identical, parallel or coplanar bearings */
+    inv_s = 1.0 / sqrt(op_dot(w, w));
+    tz[0] = w[0] * inv_s;
+    tz[1] = w[1] * inv_s;
+    tz[2] = w[2] * inv_s;
+    op_cross(tz, f1, ty);
+    T->x = op_dot(f1, f3);
+    T->y = op_dot(ty, f3);
+    T->z = op_dot(tz, f3);
+    T->b = op_dot(f1, f2) * inv_s;
+    T->inv_s = inv_s;
+    T->g12 = op_dist2(f1, f2);
+    T->g23 = op_dist2(f2, f3);
+    T->g13 = op_dist2(f1, f3);
+    return 1;
+}
+
+/* Largest real root of m^3 + B m^2 + C m + D: closed form, then 2 Newton steps. */
+static double op_cubic_largest_root(double B, double C, double D)
+{
+    const double P = C - B * B / 3.0;
+    const double Q = (2.0 * B * B / 27.0 - C / 3.0) * B + D;
+    const double disc = 0.25 * Q * Q + P * P * P / 27.0;
+    double m;
+    int k;
+    if (disc > 0.0) { /* one real root: stable Cardano */
+        const double A = -copysign(cbrt(0.5 * fabs(Q) + sqrt(disc)), Q);
+        m = (A != 0.0) ? A - P / (3.0 * A) : 0.0;
+    } else { /* three real roots: the largest, trigonometric form */
+        const double rr = sqrt(P < 0.0 ? -P / 3.0 : 0.0);
+        double ca = (rr > 0.0) ? -0.5 * Q / (rr * rr * rr) : 1.0;
+        if (ca > 1.0) ca = 1.0;
+        if (ca < -1.0) ca = -1.0;
+        m = 2.0 * rr * cos(acos(ca) / 3.0);
+    }
+    m -= B / 3.0;
+    for (k = 0; k < 2; k++) {
+        const double fm = ((m + B) * m + C) * m + D;
+        const double dm = (3.0 * m + 2.0 * B) * m + C;
+        if (dm != 0.0) m -= fm / dm;
+    }
+    return m;
+}
+
+/* Real parts of the roots of y^2 + beta y + gamma; returns 1 if they are real. */
+static int op_quadratic(double beta, double gamma, double *r1, double *r2)
+{
+    const double disc = 0.25 * beta * beta - gamma;
+    if (disc >= 0.0) {
+        const double q = -0.5 * beta - copysign(sqrt(disc), beta);
+        *r1 = q;
+        *r2 = (q != 0.0) ? gamma / q : 0.0;
+        return 1;
+    }
+    *r1 = *r2 = -0.5 * beta;
+    return 0;
+}
+
+static double op_quartic_eval(double A, double B, double C, double D, double x)
+{
+    return (((x + A) * x + B) * x + C) * x + D;
+}
+
+/* Roots of the monic quartic x^4 + A x^3 + B x^2 + C x + D: the real ones
+ * (complex pairs are skipped), in the order of the NumPy reference, polished by
+ * two guarded Newton steps.  Returns how many were written to x[]. */
+static int op_quartic_real_roots(double A, double B, double C, double D, double x[4])
+{
+    const double A2 = A * A;
+    const double p = B - 0.375 * A2;
+    const double q = (0.125 * A2 - 0.5 * B) * A + C;
+    const double r = ((-0.01171875 * A2 + 0.0625 * B) * A - 0.25 * C) * A + D;
+    double m = op_cubic_largest_root(p, 0.25 * p * p - r, -0.125 * q * q);
+    double s, h, base, y[4];
+    int n = 0, k, i;
+    if (!(m > 0.0)) m = 0.0; /* also maps NaN to 0: the roots then fail later checks */
+    s = sqrt(2.0 * m);
+    if (s > 0.0) {
+        h = q / (2.0 * s);
+    } else {
+        const double e = (m + 0.5 * p) * (m + 0.5 * p) - r;
+        h = sqrt(e > 0.0 ? e : 0.0);
+    }
+    base = 0.5 * p + m;
+    if (op_quadratic(-s, base + h, &y[n], &y[n + 1])) n += 2;
+    if (op_quadratic(s, base - h, &y[n], &y[n + 1])) n += 2;
+    for (i = 0; i < n; i++) {
+        double xi = y[i] - 0.25 * A;
+        for (k = 0; k < 2; k++) {
+            const double fx = op_quartic_eval(A, B, C, D, xi);
+            const double dfx = ((4.0 * xi + 3.0 * A) * xi + 2.0 * B) * xi + C;
+            if (dfx != 0.0) {
+                const double xn = xi - fx / dfx;
+                if (fabs(op_quartic_eval(A, B, C, D, xn)) < fabs(fx)) xi = xn;
+            }
+        }
+        x[i] = xi;
+    }
+    return n;
+}
+
+/* Step 4: depths of the candidate with cos(theta) = ct for target-frame
+ * geometry P2 = (d12, 0, 0), P3 = (p1, p2, 0).  0 if unusable. */
+static int op_depths(const op_tau *T, double root, double p1, double p2, double d12, double l[3])
+{
+    double ct, num, den, h2, ih, sa, ca, e1, e2, ls;
+    if (!(fabs(root) <= 1.0 + OP_COS_TOL)) return 0;
+    ct = root > 1.0 ? 1.0 : (root < -1.0 ? -1.0 : root);
+    num = T->x * p1 + (ct * p2 - d12 * T->b) * T->y; /* cot(alpha) = num / den */
+    den = T->x * ct * p2 + (d12 - p1) * T->y;
+    h2 = num * num + den * den;
+    if (!(h2 > 0.0)) return 0;
+    ih = 1.0 / sqrt(h2);
+    sa = fabs(den) * ih;
+    ca = (den < 0.0 ? -num : num) * ih;
+    l[0] = d12 * (sa * T->b + ca);
+    l[1] = d12 * sa * T->inv_s;
+    e1 = p1 - l[0] * ca;
+    e2 = p2 - l[0] * sa * ct;
+    ls = l[0] * sa;
+    l[2] = sqrt(e1 * e1 + e2 * e2 + ls * ls * (1.0 - ct * ct));
+    return 1;
+}
+
+/* Step 5: Gauss-Newton on the three distance equations; D = squared
+ * distances (12, 23, 13).  0 if the candidate is not a root. */
+static int op_polish_depths(const op_tau *T, const double D[3], int iterations, double l[3])
+{
+    const double c12 = 1.0 - 0.5 * T->g12, c23 = 1.0 - 0.5 * T->g23, c13 = 1.0 - 0.5 * T->g13;
+    int it;
+    for (it = 0; it < iterations; it++) {
+        const double l1 = l[0], l2 = l[1], l3 = l[2];
+        const double h12 = 0.5 * ((l1 - l2) * (l1 - l2) + l1 * l2 * T->g12 - D[0]);
+        const double h23 = 0.5 * ((l2 - l3) * (l2 - l3) + l2 * l3 * T->g23 - D[1]);
+        const double h13 = 0.5 * ((l1 - l3) * (l1 - l3) + l1 * l3 * T->g13 - D[2]);
+        double ja, jb, jc, jd, je, jf, det;
+        if (it == 0) {
+            double res = fabs(h12) / D[0], r2 = fabs(h23) / D[1], r3 = fabs(h13) / D[2];
+            if (r2 > res) res = r2;
+            if (r3 > res) res = r3;
+            if (!(2.0 * res <= OP_ACCEPT_TOL) || !(l1 > 0.0) || !(l2 > 0.0) || !(l3 > 0.0)) return 0;
+        }
+        ja = l1 - c12 * l2;
+        jb = l2 - c12 * l1;
+        jc = l2 - c23 * l3;
+        jd = l3 - c23 * l2;
+        je = l1 - c13 * l3;
+        jf = l3 - c13 * l1;
+        det = ja * jc * jf + jb * jd * je;
+        if (det != 0.0) {
+            const double inv = 1.0 / det;
+            l[0] = l1 - (jc * jf * h12 - jb * jf * h23 + jb * jd * h13) * inv;
+            l[1] = l2 - (jd * je * h12 + ja * jf * h23 - ja * jd * h13) * inv;
+            l[2] = l3 - (-jc * je * h12 + jb * je * h23 + ja * jc * h13) * inv;
+        }
+    }
+    return isfinite(l[0]) && isfinite(l[1]) && isfinite(l[2]) && l[0] > 0.0 && l[1] > 0.0 && l[2] > 0.0;
+}
+
+/* ------------------------------------------------------------------------ */
+/* general geometry: kneip and kneip_normalized                              */
+
+typedef struct {
+    double N[9];          /* world -> target frame, rows nx, ny, nz */
+    double p1, p2, d12;   /* target-frame geometry */
+    double inv_d12, inv_p2;
+    double D[3];          /* squared distances 12, 23, 13 */
+} op_general_geometry;
+
+static int op_general_geometry_init(const double P[9], op_general_geometry *G)
+{
+    const double *P1 = P, *P2 = P + 3, *P3 = P + 6;
+    double v12[3], v13[3], w[3], d12, d13sq, p2, inv;
+    int k;
+    for (k = 0; k < 9; k++)
+        if (!isfinite(P[k])) return 0;
+    for (k = 0; k < 3; k++) {
+        v12[k] = P2[k] - P1[k];
+        v13[k] = P3[k] - P1[k];
+    }
+    d12 = sqrt(op_dot(v12, v12));
+    d13sq = op_dot(v13, v13);
+    if (!(d12 > 0.0)) return 0;
+    inv = 1.0 / d12;
+    G->N[0] = v12[0] * inv;
+    G->N[1] = v12[1] * inv;
+    G->N[2] = v12[2] * inv;
+    op_cross(G->N, v13, w);
+    p2 = sqrt(op_dot(w, w));
+    {
+        const double scale = d12 > sqrt(d13sq) ? d12 : sqrt(d13sq);
+        if (!(p2 > OP_COLLINEAR_TOL * scale) || !isfinite(p2)) return 0;
+    }
+    G->inv_p2 = 1.0 / p2;
+    G->N[6] = w[0] * G->inv_p2;
+    G->N[7] = w[1] * G->inv_p2;
+    G->N[8] = w[2] * G->inv_p2;
+    op_cross(G->N + 6, G->N, G->N + 3);
+    G->p1 = op_dot(G->N, v13);
+    G->p2 = p2;
+    G->d12 = d12;
+    G->inv_d12 = inv;
+    G->D[0] = d12 * d12;
+    G->D[1] = op_dist2(P3, P2);
+    G->D[2] = d13sq;
+    return 1;
+}
+
+/* Table 4 row 1 (d12 general) or row 2 (d12 = 1), homogenised, monic. */
+static void op_coeffs_general(const op_tau *T, double p1, double p2, double d12, double c[4])
+{
+    const double x = T->x, y = T->y, z = T->z, b = T->b;
+    const double x2 = x * x, y2 = y * y, z2 = z * z, xy = x * y, b2 = b * b;
+    const double p1_2 = p1 * p1, p2_2 = p2 * p2, p2_3 = p2_2 * p2, p2_4 = p2_2 * p2_2, d2 = d12 * d12;
+    const double a4 = -p2_4 * (x2 + y2 + z2);
+    const double a3 = 2.0 * p2_3 * d12 * (b * (z2 + y2) - xy);
+    const double a2 = -y2 * p1_2 * p2_2 - y2 * p2_2 * d2 * b2 - y2 * p2_2 * d2 + y2 * p2_4 + x2 * p2_4 +
+                      2.0 * p1 * p2_2 * d12 * z2 + 2.0 * xy * p1 * p2_2 * d12 * b - x2 * p1_2 * p2_2 +
+                      2.0 * y2 * p1 * p2_2 * d12 - p2_2 * d2 * b2 * z2 - 2.0 * p1_2 * p2_2 * z2;
+    const double a1 = 2.0 * p1_2 * p2 * d12 * b * z2 + 2.0 * xy * p2_3 * d12 - 2.0 * y2 * p2_3 * d12 * b -
+                      2.0 * p1 * p2 * d2 * b * z2;
+    const double a0 = -2.0 * xy * p1 * p2_2 * d12 * b + y2 * p2_2 * d2 + 2.0 * p1_2 * p1 * d12 * z2 -
+                      p1_2 * d2 * z2 + y2 * p1_2 * p2_2 - p1_2 * p1_2 * z2 - 2.0 * y2 * p2_2 * p1 * d12 +
+                      x2 * p1_2 * p2_2 + y2 * p2_2 * d2 * b2;
+    const double inv = 1.0 / a4;
+    c[0] = a3 * inv;
+    c[1] = a2 * inv;
+    c[2] = a1 * inv;
+    c[3] = a0 * inv;
+}
+
+/* Step 6 for the general geometry; X scaled by `scale` (1, or d12 when the
+ * depths are in units of d12). */
+static void op_pose_general(const double f[9], const double l[3], const op_general_geometry *G,
+                            const double P1[3], double p1, double inv_d, double inv_p2, double scale,
+                            double R[9], double t[3])
+{
+    double ex[3], ey[3], ez[3], X1[3];
+    int r, c;
+    for (r = 0; r < 3; r++) {
+        X1[r] = l[0] * f[r];
+        ex[r] = (l[1] * f[3 + r] - X1[r]) * inv_d;
+        ey[r] = (l[2] * f[6 + r] - X1[r] - p1 * ex[r]) * inv_p2;
+    }
+    op_cross(ex, ey, ez);
+    for (r = 0; r < 3; r++) {
+        for (c = 0; c < 3; c++) R[3 * r + c] = ex[r] * G->N[c] + ey[r] * G->N[3 + c] + ez[r] * G->N[6 + c];
+        t[r] = scale * X1[r] - (R[3 * r] * P1[0] + R[3 * r + 1] * P1[1] + R[3 * r + 2] * P1[2]);
+    }
+}
+
+static int op_p3p_general(const double f[9], const double P[9], int normalized, double R[36], double t[12])
+{
+    op_general_geometry G;
+    op_tau T;
+    double c[4], roots[4], p1, p2, d12, D[3];
+    int nr, i, n = 0;
+    if (!op_general_geometry_init(P, &G) || !op_tau_frame(f, &T)) return 0;
+    if (normalized) { /* ch. IV.B: units of d12 */
+        const double i2 = G.inv_d12 * G.inv_d12;
+        p1 = G.p1 * G.inv_d12;
+        p2 = G.p2 * G.inv_d12;
+        d12 = 1.0;
+        D[0] = 1.0;
+        D[1] = G.D[1] * i2;
+        D[2] = G.D[2] * i2;
+    } else {
+        p1 = G.p1;
+        p2 = G.p2;
+        d12 = G.d12;
+        D[0] = G.D[0];
+        D[1] = G.D[1];
+        D[2] = G.D[2];
+    }
+    op_coeffs_general(&T, p1, p2, d12, c);
+    nr = op_quartic_real_roots(c[0], c[1], c[2], c[3], roots);
+    for (i = 0; i < nr; i++) {
+        double l[3];
+        if (!op_depths(&T, roots[i], p1, p2, d12, l)) continue;
+        if (!op_polish_depths(&T, D, 2, l)) continue;
+        if (normalized)
+            op_pose_general(f, l, &G, P, p1, 1.0, 1.0 / p2, G.d12, R + 9 * n, t + 3 * n);
+        else
+            op_pose_general(f, l, &G, P, p1, G.inv_d12, G.inv_p2, 1.0, R + 9 * n, t + 3 * n);
+        n++;
+    }
+    return n;
+}
+
+int op_p3p_kneip(const double f[9], const double P[9], double R[36], double t[12])
+{
+    return op_p3p_general(f, P, 0, R, t);
+}
+
+int op_p3p_kneip_normalized(const double f[9], const double P[9], double R[36], double t[12])
+{
+    return op_p3p_general(f, P, 1, R, t);
+}
+
+/* ------------------------------------------------------------------------ */
+/* tailored: orthogonal and square                                           */
+
+int op_orthogonal_geometry_init(op_orthogonal_geometry *g, double a, double b)
+{
+    const double u = b / a;
+    const double u2 = u * u;
+    if (!(a > 0.0) || !(b > 0.0) || !isfinite(a) || !isfinite(b) || !(u2 > 0.0) || !isfinite(u2) ||
+        !isfinite(1.0 / u2)) {
+        g->a = g->b = g->u = g->inv_u = g->m2_inv_u = g->minv_u2 = g->d23sq = g->d13sq = NAN;
+        return 0;
+    }
+    g->a = a;
+    g->b = b;
+    g->u = u;
+    g->inv_u = a / b;
+    g->m2_inv_u = -2.0 * g->inv_u;
+    g->minv_u2 = -1.0 / u2;
+    g->d23sq = u2;
+    g->d13sq = 1.0 + u2;
+    return 1;
+}
+
+/* Step 6 for the canonical frame: ex = X2 - X1, ey = (X3 - X2) / u (units of a). */
+static void op_pose_canonical(const double f[9], const double l[3], double inv_u, double a, double R[9],
+                              double t[3])
+{
+    double ex[3], ey[3], ez[3];
+    int r;
+    for (r = 0; r < 3; r++) {
+        const double X1 = l[0] * f[r], X2 = l[1] * f[3 + r], X3 = l[2] * f[6 + r];
+        ex[r] = X2 - X1;
+        ey[r] = (X3 - X2) * inv_u;
+        t[r] = a * X1;
+    }
+    op_cross(ex, ey, ez);
+    for (r = 0; r < 3; r++) {
+        R[3 * r] = ex[r];
+        R[3 * r + 1] = ey[r];
+        R[3 * r + 2] = ez[r];
+    }
+}
+
+int op_p3p_kneip_orthogonal(const double f[9], const op_orthogonal_geometry *g, double R[36], double t[12])
+{
+    op_tau T;
+    double roots[4], D[3];
+    int nr, i, n = 0;
+    if (!(g->u > 0.0) || !op_tau_frame(f, &T)) return 0;
+    {
+        /* Table 4 row 3 (p1 = 1, p2 = u), homogenised, divided by a4 = -u^2 */
+        const double x = T.x, y = T.y, z = T.z, b = T.b;
+        const double xy = x * y, y2 = y * y, yz2 = y2 + z * z, xyb = x - y * b;
+        const double A = g->m2_inv_u * (b * yz2 - xy);
+        const double B = g->minv_u2 * (g->d23sq * (x * x + y2) - x * x - b * b * yz2 + 2.0 * xy * b);
+        const double C = g->m2_inv_u * (xy - y2 * b);
+        const double Dq = g->minv_u2 * xyb * xyb;
+        nr = op_quartic_real_roots(A, B, C, Dq, roots);
+    }
+    D[0] = 1.0;
+    D[1] = g->d23sq;
+    D[2] = g->d13sq;
+    for (i = 0; i < nr; i++) {
+        double l[3];
+        if (!op_depths(&T, roots[i], 1.0, g->u, 1.0, l)) continue;
+        if (!op_polish_depths(&T, D, 2, l)) continue;
+        op_pose_canonical(f, l, g->inv_u, g->a, R + 9 * n, t + 3 * n);
+        n++;
+    }
+    return n;
+}
+
+int op_p3p_kneip_square(const double f[9], double a, double R[36], double t[12])
+{
+    const double D[3] = {1.0, 1.0, 2.0};
+    op_tau T;
+    double roots[4];
+    int nr, i, n = 0;
+    if (!(a > 0.0) || !isfinite(a) || !op_tau_frame(f, &T)) return 0;
+    {
+        /* Table 4 row 4 (p1 = p2 = 1), homogenised, divided by a4 = -1 */
+        const double x = T.x, y = T.y, z = T.z, b = T.b;
+        const double xy = x * y, y2 = y * y, yz2 = y2 + z * z, xyb = x - y * b;
+        const double A = -2.0 * (b * yz2 - xy);
+        const double B = -(y2 - b * b * yz2 + 2.0 * xy * b);
+        const double C = -2.0 * (xy - y2 * b);
+        const double Dq = -xyb * xyb;
+        nr = op_quartic_real_roots(A, B, C, Dq, roots);
+    }
+    for (i = 0; i < nr; i++) {
+        double l[3];
+        if (!op_depths(&T, roots[i], 1.0, 1.0, 1.0, l)) continue;
+        if (!op_polish_depths(&T, D, 2, l)) continue;
+        op_pose_canonical(f, l, 1.0, a, R + 9 * n, t + 3 * n);
+        n++;
+    }
+    return n;
+}

@@ -1,0 +1,466 @@
+"""Kneip P3P solvers (Kneip, Scaramuzza, Siegwart, CVPR 2011), general and tailored.
+
+Four variants, one API, two backends (``backend="c"``, the default, runs the C99
+core ``pipeline/core/p3p.c`` with the batch loop in C; ``backend="numpy"`` is
+the readable vectorised reference below, the same algorithm step for step):
+
+``kneip(bearings, points)``
+    The general solver of the thesis ch. III.A.3 / Table 4 row 1: points given
+    per call, world -> target frame ``N`` and camera -> ``tau`` frame ``T`` as
+    in eqs. (3), quartic in ``cos(theta)``.
+``kneip_normalized(bearings, points)``
+    ch. IV.B: the same in units of ``|P2 - P1|`` (Table 4 row 2); depths are
+    scaled back with three multiplications.
+``kneip_orthogonal(bearings, a, b)``
+    ch. IV.C / Table 4 row 3: canonical points ``P1=(0,0,0)``, ``P2=(a,0,0)``,
+    ``P3=(a,b,0)`` (right angle at P2), ``p1 = 1``, ``p2 = u = b/a``; no point
+    reordering (ch. IV.A); the geometry terms are precomputed once.
+``kneip_square(bearings, a)``
+    ch. IV.D / Table 4 row 4: the same with ``a == b``.
+
+Shapes: ``bearings (..., 3, 3)`` unit vectors in the camera frame
+(``bearings[..., i, :]`` looks at point ``i``), ``points (..., 3, 3)``, ``a``,
+``b`` scalars or arrays; all broadcast by NumPy's rules.  Returns ``R (...,4,3,3)``,
+``t (...,4,3)`` (``X_cam = R @ X_world + t``; for the tailored solvers the world
+is the canonical frame above) and ``n (...)`` the number of solutions; slots
+``>= n`` are NaN.
+
+What differs from the original paper's code (all documented in the README):
+
+* the quartic is *homogenised*: every coefficient of Table 4 is multiplied by
+  ``z^2`` (``z`` the third component of ``f3`` in the ``tau`` frame), so
+  ``phi1^2 -> x^2``, ``phi1 phi2 -> x y``, ``phi2^2 -> y^2``, ``1 -> z^2``: no
+  division by ``z`` (which vanishes when the camera nears the target plane)
+  and none by ``phi2`` in ``cot(alpha)``;
+* no reordering of P1/P2 in any variant: the candidates are recovered as the
+  three depths ``lambda_i`` (``|CP1|`` by the sine rule, ``|CP2|``, ``|CP3|``
+  in the target frame), which do not depend on the sign of ``sin(theta)``;
+  the pose then comes from the three camera-frame points ``lambda_i f_i``,
+  so ``theta < 0`` needs no special case (ch. IV.A);
+* ``sin(alpha)``, ``cos(alpha)`` come from the numerator and denominator of
+  ``cot(alpha)`` with one square root (no ``sqrt(1 - c^2)``);
+* roots are polished: two guarded Newton steps on the quartic, then
+  Gauss-Newton steps on the three depths (as Lambda Twist does); a candidate
+  whose depths do not satisfy the three distance equations to ``1e-4``
+  relative before polishing (a complex root), or with a non-positive depth,
+  is dropped.
+
+Bad input gives ``n = 0``: non-finite values, bearings that are not unit
+(``| |f|^2 - 1 | > 1e-6``; bearings are *not* renormalised), bearings whose
+determinant ``|det[f1 f2 f3]| <= 1e-12`` (identical, parallel or coplanar
+bearings: collinear image points), coincident or collinear points, ``a <= 0``
+or ``b <= 0``.  Wrong shapes or dtypes raise ``ValueError`` / ``TypeError``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+MAX_SOLUTIONS = 4
+
+#: bearings must satisfy | |f|^2 - 1 | <= UNIT_TOL
+UNIT_TOL = 1e-6
+#: |det[f1 f2 f3]| <= DET_TOL: coplanar / parallel bearings, no solution
+DET_TOL = 1e-12
+#: points with |(P2-P1) x (P3-P1)| <= COLLINEAR_TOL * max(|P2-P1|, |P3-P1|)^2 are collinear
+COLLINEAR_TOL = 1e-10
+#: a candidate whose relative distance residual exceeds this before polishing is not a root
+ACCEPT_TOL = 1e-4
+#: roots with |cos(theta)| > 1 + COS_TOL are dropped, the others clamped
+COS_TOL = 1e-6
+
+VARIANTS = ("kneip", "kneip_normalized", "kneip_orthogonal", "kneip_square")
+
+# ----------------------------------------------------------------------------
+# input handling
+# ----------------------------------------------------------------------------
+
+
+def _check_backend(backend):
+    if backend not in ("c", "numpy"):
+        raise ValueError(f"backend must be 'c' or 'numpy', got {backend!r}")
+
+
+def _as_real(x, name):
+    arr = np.asarray(x)
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise TypeError(f"{name} must be a real numeric array, got dtype {arr.dtype}")
+    return arr.astype(np.float64, copy=False)
+
+
+def _as_triplets(x, name):
+    arr = _as_real(x, name)
+    if arr.ndim < 2 or arr.shape[-2:] != (3, 3):
+        raise ValueError(f"{name} must have shape (..., 3, 3) (three 3-vectors), got {arr.shape}")
+    return arr
+
+
+def _batch_shape(*shapes):
+    try:
+        return np.broadcast_shapes(*shapes)
+    except ValueError:
+        raise ValueError("batch shapes do not broadcast: " + ", ".join(str(s) for s in shapes)) from None
+
+
+def _flat(arr, batch, tail):
+    """``arr`` broadcast to ``batch + tail`` and flattened to ``(M, prod(tail))``, M in {1, N}."""
+    if int(np.prod(arr.shape[: arr.ndim - len(tail)], dtype=np.int64)) == 1:
+        return np.ascontiguousarray(arr.reshape((1, -1)))
+    full = np.broadcast_to(arr, batch + tail)
+    return np.ascontiguousarray(full.reshape((-1, int(np.prod(tail, dtype=np.int64)))))
+
+
+def _run(variant, bearings, geom, geom_tail, backend):
+    """Common driver: ``geom`` is the points ``(...,3,3)`` or the edge lengths ``(..., k)``."""
+    _check_backend(backend)
+    batch = _batch_shape(bearings.shape[:-2], geom.shape[: geom.ndim - len(geom_tail)])
+    N = int(np.prod(batch, dtype=np.int64))
+    f = _flat(bearings, batch, (3, 3))
+    g = _flat(geom, batch, geom_tail)
+    if N == 0:
+        R = np.empty((0, 4, 3, 3))
+        t = np.empty((0, 4, 3))
+        n = np.empty((0,), dtype=np.intp)
+    elif backend == "c":
+        from . import _core
+
+        R, t, n = _core.p3p_batch(variant, f, g)
+    else:
+        f = np.broadcast_to(f, (N, 9)).reshape(N, 3, 3)
+        g = np.broadcast_to(g, (N, g.shape[1]))
+        R, t, n = _NUMPY[variant](f, g)
+    return R.reshape(batch + (4, 3, 3)), t.reshape(batch + (4, 3)), n.reshape(batch)
+
+
+def kneip(bearings, points, backend="c"):
+    """General Kneip P3P.  ``bearings (...,3,3)`` unit, ``points (...,3,3)`` world points.
+
+    Returns ``R (...,4,3,3)``, ``t (...,4,3)``, ``n (...)``; ``X_cam = R @ X + t``.
+    """
+    f = _as_triplets(bearings, "bearings")
+    P = _as_triplets(points, "points")
+    return _run("kneip", f, P, (3, 3), backend)
+
+
+def kneip_normalized(bearings, points, backend="c"):
+    """Distance-normalised Kneip P3P (thesis ch. IV.B); arguments as :func:`kneip`."""
+    f = _as_triplets(bearings, "bearings")
+    P = _as_triplets(points, "points")
+    return _run("kneip_normalized", f, P, (3, 3), backend)
+
+
+def _edges(name, *values):
+    arrs = [_as_real(v, name) for v in values]
+    shape = _batch_shape(*(a.shape for a in arrs))
+    return np.stack([np.broadcast_to(a, shape) for a in arrs], axis=-1)
+
+
+def kneip_orthogonal(bearings, a, b, backend="c"):
+    """Kneip P3P tailored to ``P1=(0,0,0), P2=(a,0,0), P3=(a,b,0)`` (thesis ch. IV.C).
+
+    ``a``, ``b`` (metres, > 0) scalars or arrays broadcasting with the batch.
+    The pose maps that canonical frame into the camera.
+    """
+    f = _as_triplets(bearings, "bearings")
+    ab = _edges("a, b", a, b)
+    return _run("kneip_orthogonal", f, ab, (2,), backend)
+
+
+def kneip_square(bearings, a, backend="c"):
+    """Kneip P3P tailored to the square ``P1=(0,0,0), P2=(a,0,0), P3=(a,a,0)`` (ch. IV.D)."""
+    f = _as_triplets(bearings, "bearings")
+    aa = _edges("a", a)
+    return _run("kneip_square", f, aa, (1,), backend)
+
+
+# ----------------------------------------------------------------------------
+# NumPy reference: the same algorithm as p3p.c, vectorised over the batch
+# ----------------------------------------------------------------------------
+
+
+def _dot(u, v):
+    return np.einsum("...i,...i->...", u, v)
+
+
+def _valid_bearings(f):
+    """Finite, unit to UNIT_TOL, |det| > DET_TOL."""
+    ok = np.all(np.isfinite(f), axis=(-2, -1))
+    ok &= np.all(np.abs(_dot(f, f) - 1.0) <= UNIT_TOL, axis=-1)
+    fz = np.where(ok[:, None, None], f, 0.0)
+    det = _dot(np.cross(fz[:, 0], fz[:, 1]), fz[:, 2])  # w . f3, as the C core
+    return ok & (np.abs(det) > DET_TOL)
+
+
+def _tau_frame(f):
+    """The camera -> tau frame of eq. (3): ``f3`` there is ``(x, y, z)``; ``b = cot(beta)``."""
+    f1, f2, f3 = f[:, 0], f[:, 1], f[:, 2]
+    c12 = _dot(f1, f2)
+    w = np.cross(f1, f2)
+    inv_s = 1.0 / np.sqrt(_dot(w, w))  # 1 / sin(beta)
+    tz = w * inv_s[:, None]
+    ty = np.cross(tz, f1)
+    return {
+        "x": _dot(f1, f3), "y": _dot(ty, f3), "z": _dot(tz, f3),
+        "b": c12 * inv_s, "inv_s": inv_s,
+        "g12": _dot(f1 - f2, f1 - f2), "g23": _dot(f2 - f3, f2 - f3), "g13": _dot(f1 - f3, f1 - f3),
+    }
+
+
+def _cubic_largest_root(B, C, D):
+    """Largest real root of ``m^3 + B m^2 + C m + D`` (closed form + 2 Newton steps)."""
+    P = C - B * B / 3.0
+    Q = (2.0 * B * B / 27.0 - C / 3.0) * B + D
+    disc = 0.25 * Q * Q + P * P * P / 27.0
+    # one real root (disc > 0): stable Cardano
+    A = -np.copysign(np.cbrt(0.5 * np.abs(Q) + np.sqrt(np.maximum(disc, 0.0))), Q)
+    z1 = np.where(A != 0.0, A - P / (3.0 * np.where(A != 0.0, A, 1.0)), 0.0)
+    # three real roots (disc <= 0): trigonometric form, largest one
+    rr = np.sqrt(np.maximum(-P / 3.0, 0.0))
+    cosarg = np.where(rr > 0.0, -0.5 * Q / np.where(rr > 0.0, rr * rr * rr, 1.0), 1.0)
+    z3 = 2.0 * rr * np.cos(np.arccos(np.clip(cosarg, -1.0, 1.0)) / 3.0)
+    m = np.where(disc > 0.0, z1, z3) - B / 3.0
+    for _ in range(2):
+        fm = ((m + B) * m + C) * m + D
+        dm = (3.0 * m + 2.0 * B) * m + C
+        step = np.where(dm != 0.0, fm / np.where(dm != 0.0, dm, 1.0), 0.0)
+        m = m - step
+    return m
+
+
+def _quadratic_real_parts(beta, gamma):
+    """Real parts of the roots of ``y^2 + beta y + gamma`` (stable formula), and whether real."""
+    disc = 0.25 * beta * beta - gamma
+    sq = np.sqrt(np.maximum(disc, 0.0))
+    r1 = -0.5 * beta - np.copysign(sq, beta)
+    r2 = np.where(r1 != 0.0, gamma / np.where(r1 != 0.0, r1, 1.0), 0.0)
+    real = disc >= 0.0
+    return np.where(real, r1, -0.5 * beta), np.where(real, r2, -0.5 * beta), real
+
+
+def _quartic_roots(a4, a3, a2, a1, a0):
+    """Real parts of the 4 roots of the quartic (Ferrari via the resolvent cubic), polished.
+
+    Returns ``roots (N,4)`` and ``real (N,4)`` (False for a complex pair).
+    """
+    inv = 1.0 / a4
+    A, B, C, D = a3 * inv, a2 * inv, a1 * inv, a0 * inv
+    # depressed quartic y^4 + p y^2 + q y + r, x = y - A/4
+    A2 = A * A
+    p = B - 0.375 * A2
+    q = (0.125 * A2 - 0.5 * B) * A + C
+    r = ((-0.01171875 * A2 + 0.0625 * B) * A - 0.25 * C) * A + D
+    # resolvent: y^4 + p y^2 + q y + r = (y^2 + p/2 + m)^2 - (s y - q/(2s))^2, s^2 = 2m
+    m = _cubic_largest_root(p, 0.25 * p * p - r, -0.125 * q * q)
+    m = np.maximum(m, 0.0)
+    s = np.sqrt(2.0 * m)
+    use_div = s > 0.0
+    h = np.where(use_div, q / np.where(use_div, 2.0 * s, 1.0),
+                 np.sqrt(np.maximum((m + 0.5 * p) ** 2 - r, 0.0)))
+    base = 0.5 * p + m
+    y1, y2, real12 = _quadratic_real_parts(-s, base + h)
+    y3, y4, real34 = _quadratic_real_parts(s, base - h)
+    roots = np.stack([y1, y2, y3, y4], axis=1) - 0.25 * A[:, None]
+    real = np.stack([real12, real12, real34, real34], axis=1)
+    # guarded Newton on the monic quartic
+    Ac, Bc, Cc, Dc = (c[:, None] for c in (A, B, C, D))
+    for _ in range(2):
+        x = roots
+        fx = (((x + Ac) * x + Bc) * x + Cc) * x + Dc
+        dfx = ((4.0 * x + 3.0 * Ac) * x + 2.0 * Bc) * x + Cc
+        xn = x - np.where(dfx != 0.0, fx / np.where(dfx != 0.0, dfx, 1.0), 0.0)
+        fn = (((xn + Ac) * xn + Bc) * xn + Cc) * xn + Dc
+        roots = np.where(np.abs(fn) < np.abs(fx), xn, x)
+    return roots, real
+
+
+def _coeffs_general(fr, p1, p2, d12):
+    """Table 4 row 1, homogenised (times z^2)."""
+    x, y, z, b = fr["x"], fr["y"], fr["z"], fr["b"]
+    x2, y2, z2, xy, b2 = x * x, y * y, z * z, x * y, b * b
+    p1_2, p2_2 = p1 * p1, p2 * p2
+    p2_3, p2_4, d2 = p2_2 * p2, p2_2 * p2_2, d12 * d12
+    a4 = -p2_4 * (x2 + y2 + z2)
+    a3 = 2.0 * p2_3 * d12 * (b * (z2 + y2) - xy)
+    a2 = (-y2 * p1_2 * p2_2 - y2 * p2_2 * d2 * b2 - y2 * p2_2 * d2 + y2 * p2_4 + x2 * p2_4
+          + 2.0 * p1 * p2_2 * d12 * z2 + 2.0 * xy * p1 * p2_2 * d12 * b - x2 * p1_2 * p2_2
+          + 2.0 * y2 * p1 * p2_2 * d12 - p2_2 * d2 * b2 * z2 - 2.0 * p1_2 * p2_2 * z2)
+    a1 = (2.0 * p1_2 * p2 * d12 * b * z2 + 2.0 * xy * p2_3 * d12 - 2.0 * y2 * p2_3 * d12 * b
+          - 2.0 * p1 * p2 * d2 * b * z2)
+    a0 = (-2.0 * xy * p1 * p2_2 * d12 * b + y2 * p2_2 * d2 + 2.0 * p1_2 * p1 * d12 * z2
+          - p1_2 * d2 * z2 + y2 * p1_2 * p2_2 - p1_2 * p1_2 * z2 - 2.0 * y2 * p2_2 * p1 * d12
+          + x2 * p1_2 * p2_2 + y2 * p2_2 * d2 * b2)
+    return a4, a3, a2, a1, a0
+
+
+def _coeffs_orthogonal(fr, u):
+    """Table 4 row 3 (p1 = d12 = 1, p2 = u), homogenised and divided by u^2 (a4 = -u^2)."""
+    x, y, z, b = fr["x"], fr["y"], fr["z"], fr["b"]
+    xy, y2 = x * y, y * y
+    yz2 = y2 + z * z
+    xyb = x - y * b
+    a4 = -u * u + 0.0 * x
+    a3 = 2.0 * u * (b * yz2 - xy)
+    a2 = u * u * (x * x + y2) - x * x - b * b * yz2 + 2.0 * xy * b
+    a1 = 2.0 * u * (xy - y2 * b)
+    a0 = xyb * xyb
+    return a4, a3, a2, a1, a0
+
+
+def _depths(fr, roots, real, p1, p2, d12):
+    """Depths ``lambda (N,4,3)`` of the candidates from cos(theta), and which are usable."""
+    x, y, b, inv_s = (fr[k][:, None] for k in ("x", "y", "b", "inv_s"))
+    p1, p2, d12 = p1[:, None], p2[:, None], d12[:, None]
+    ok = real & (np.abs(roots) <= 1.0 + COS_TOL)
+    ct = np.clip(roots, -1.0, 1.0)
+    num = x * p1 + (ct * p2 - d12 * b) * y  # cot(alpha) = num / den
+    den = x * ct * p2 + (d12 - p1) * y
+    hyp = np.sqrt(num * num + den * den)
+    ok &= hyp > 0.0
+    hyp = np.where(ok, hyp, 1.0)
+    sa = np.abs(den) / hyp
+    ca = np.copysign(1.0, den) * num / hyp
+    l1 = d12 * (sa * b + ca)  # |C P1|, sine rule
+    l2 = d12 * sa * inv_s  # |C P2|
+    e1 = p1 - l1 * ca  # P3 - C in the target frame: (e1, e2, +-e3)
+    e2 = p2 - l1 * sa * ct
+    l3 = np.sqrt(e1 * e1 + e2 * e2 + (l1 * sa) ** 2 * (1.0 - ct * ct))
+    return np.stack([l1, l2, l3], axis=-1), ok
+
+
+def _polish_depths(lam, ok, fr, d2, iterations=2):
+    """Gauss-Newton on ``|l_i f_i - l_j f_j|^2 = d_ij^2``; drop non-roots and non-positive depths.
+
+    ``d2 (N,3)`` squared distances (12, 23, 13).  The residual is evaluated as
+    ``(l_i - l_j)^2 + l_i l_j |f_i - f_j|^2 - d_ij^2``: no cancellation between
+    ``l^2`` terms of the size of the squared range (which would cost
+    ``range^2 * eps``) and insensitive to the last-bit norm of the bearings.
+    """
+    g12, g23, g13 = (fr[k][:, None] for k in ("g12", "g23", "g13"))
+    c12, c23, c13 = 1.0 - 0.5 * g12, 1.0 - 0.5 * g23, 1.0 - 0.5 * g13
+    D12, D23, D13 = d2[:, 0:1], d2[:, 1:2], d2[:, 2:3]
+    for it in range(iterations):
+        l1, l2, l3 = lam[..., 0], lam[..., 1], lam[..., 2]
+        h12 = 0.5 * ((l1 - l2) ** 2 + l1 * l2 * g12 - D12)
+        h23 = 0.5 * ((l2 - l3) ** 2 + l2 * l3 * g23 - D23)
+        h13 = 0.5 * ((l1 - l3) ** 2 + l1 * l3 * g13 - D13)
+        if it == 0:
+            res = np.maximum(np.maximum(np.abs(h12) / D12, np.abs(h23) / D23), np.abs(h13) / D13)
+            ok = ok & (2.0 * res <= ACCEPT_TOL) & (l1 > 0) & (l2 > 0) & (l3 > 0)
+        # half Jacobian J = [[ja, jb, 0], [0, jc, jd], [je, 0, jf]], closed-form inverse
+        ja, jb = l1 - c12 * l2, l2 - c12 * l1
+        jc, jd = l2 - c23 * l3, l3 - c23 * l2
+        je, jf = l1 - c13 * l3, l3 - c13 * l1
+        det = ja * jc * jf + jb * jd * je
+        good = ok & (det != 0.0)
+        inv = np.where(good, 1.0 / np.where(good, det, 1.0), 0.0)
+        d1 = (jc * jf * h12 - jb * jf * h23 + jb * jd * h13) * inv
+        d2_ = (jd * je * h12 + ja * jf * h23 - ja * jd * h13) * inv
+        d3 = (-jc * je * h12 + jb * je * h23 + ja * jc * h13) * inv
+        lam = lam - np.stack([d1, d2_, d3], axis=-1)
+    ok &= np.all(np.isfinite(lam), axis=-1) & np.all(lam > 0, axis=-1)
+    return lam, ok
+
+
+def _pack(R, t, ok):
+    """Compact the usable candidates to the front, NaN the rest."""
+    order = np.argsort(~ok, axis=1, kind="stable")
+    okc = np.take_along_axis(ok, order, axis=1)
+    R = np.take_along_axis(R, order[:, :, None, None], axis=1)
+    t = np.take_along_axis(t, order[:, :, None], axis=1)
+    R = np.where(okc[:, :, None, None], R, np.nan)
+    t = np.where(okc[:, :, None], t, np.nan)
+    return R, t, okc.sum(axis=1).astype(np.intp)
+
+
+def _camera_frame(f, lam):
+    """Camera-frame points ``X (N,4,3,3)`` = lambda_i f_i."""
+    return lam[..., :, None] * f[:, None, :, :]
+
+
+def _general_numpy(f, g, normalized):
+    N = f.shape[0]
+    P = g.reshape(N, 3, 3)
+    P1, P2, P3 = P[:, 0], P[:, 1], P[:, 2]
+    ok = _valid_bearings(f) & np.all(np.isfinite(P), axis=(1, 2))
+    v12, v13, v23 = P2 - P1, P3 - P1, P3 - P2
+    d12 = np.sqrt(_dot(v12, v12))
+    d13sq = _dot(v13, v13)
+    ok &= d12 > 0
+    d12s = np.where(ok, d12, 1.0)
+    nx = v12 / d12s[:, None]
+    w = np.cross(nx, v13)
+    p2 = np.sqrt(_dot(w, w))  # = ny . (P3 - P1)
+    ok &= p2 > COLLINEAR_TOL * np.maximum(d12, np.sqrt(d13sq))
+    p2s = np.where(ok, p2, 1.0)
+    nz = w / p2s[:, None]
+    ny = np.cross(nz, nx)
+    p1 = _dot(nx, v13)
+    Nmat = np.stack([nx, ny, nz], axis=1)  # world -> target frame (rows)
+    fs = np.where(ok[:, None, None], f, np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]))
+    fr = _tau_frame(fs)
+    d2 = np.stack([d12 * d12, _dot(v23, v23), d13sq], axis=1)
+    if normalized:  # ch. IV.B: solve in units of d12 (Table 4 row 2)
+        inv_d = 1.0 / d12s
+        p1n, p2n, one = p1 * inv_d, p2s * inv_d, np.ones(N)
+        coeffs = _coeffs_general(fr, p1n, p2n, one)
+        roots, real = _quartic_roots(*coeffs)
+        lam, okc = _depths(fr, roots, real, p1n, p2n, one)
+        lam, okc = _polish_depths(lam, okc & ok[:, None], fr, d2 * (inv_d * inv_d)[:, None])
+        X = _camera_frame(fs, lam)  # units of d12
+        ex = X[:, :, 1] - X[:, :, 0]
+        ey = (X[:, :, 2] - X[:, :, 0] - p1n[:, None, None] * ex) / p2n[:, None, None]
+        X1 = X[:, :, 0] * d12s[:, None, None]  # the three multiplications
+    else:
+        coeffs = _coeffs_general(fr, p1, p2s, d12s)
+        roots, real = _quartic_roots(*coeffs)
+        lam, okc = _depths(fr, roots, real, p1, p2s, d12s)
+        lam, okc = _polish_depths(lam, okc & ok[:, None], fr, d2)
+        X = _camera_frame(fs, lam)
+        ex = (X[:, :, 1] - X[:, :, 0]) / d12s[:, None, None]
+        ey = (X[:, :, 2] - X[:, :, 0] - p1[:, None, None] * ex) / p2s[:, None, None]
+        X1 = X[:, :, 0]
+    ez = np.cross(ex, ey)
+    Rc = np.stack([ex, ey, ez], axis=-1)  # target frame -> camera (columns)
+    R = Rc @ Nmat[:, None]
+    t = X1 - np.einsum("nsij,nj->nsi", R, P1)
+    return _pack(R, t, okc)
+
+
+def _orthogonal_numpy(f, a, b):
+    N = f.shape[0]
+    ok = _valid_bearings(f) & np.isfinite(a) & np.isfinite(b) & (a > 0) & (b > 0)
+    a = np.where(ok, a, 1.0)
+    u = np.where(ok, b, 1.0) / a
+    fs = np.where(ok[:, None, None], f, np.eye(3))
+    fr = _tau_frame(fs)
+    coeffs = _coeffs_orthogonal(fr, u)
+    roots, real = _quartic_roots(*coeffs)
+    one = np.ones(N)
+    lam, okc = _depths(fr, roots, real, one, u, one)
+    d2 = np.stack([one, u * u, 1.0 + u * u], axis=1)
+    lam, okc = _polish_depths(lam, okc & ok[:, None], fr, d2)
+    X = _camera_frame(fs, lam)  # units of a
+    ex = X[:, :, 1] - X[:, :, 0]
+    ey = (X[:, :, 2] - X[:, :, 1]) / u[:, None, None]
+    ez = np.cross(ex, ey)
+    R = np.stack([ex, ey, ez], axis=-1)
+    t = X[:, :, 0] * a[:, None, None]
+    return _pack(R, t, okc)
+
+
+_NUMPY = {
+    "kneip": lambda f, g: _general_numpy(f, g, normalized=False),
+    "kneip_normalized": lambda f, g: _general_numpy(f, g, normalized=True),
+    "kneip_orthogonal": lambda f, g: _orthogonal_numpy(f, g[:, 0], g[:, 1]),
+    "kneip_square": lambda f, g: _orthogonal_numpy(f, g[:, 0], g[:, 0]),
+}
+
+
+def _np_errstate(func):
+    def wrapped(f, g):
+        with np.errstate(all="ignore"):
+            return func(f, g)
+
+    return wrapped
+
+
+_NUMPY = {k: _np_errstate(v) for k, v in _NUMPY.items()}
