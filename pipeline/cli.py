@@ -17,6 +17,7 @@ from .errors import UserError
 
 # Modules that contribute subcommands, in the order --help lists them.
 COMMAND_MODULES = [
+    "pipeline.demo",
     "pipeline.bench",
     "render.cli",
 ]

@@ -15,7 +15,99 @@
 #include <numpy/arrayobject.h>
 
 /* ===== section: P3P ===== */
+/*
+ * P3P (pipeline/p3p.py): p3p_batch(variant, bearings (Mf, 9), geometry (Mg, k))
+ * with Mf, Mg in {1, N}; geometry is the points (k = 9) for kneip and
+ * kneip_normalized, (a, b) (k = 2) for kneip_orthogonal, a (k = 1) for
+ * kneip_square.  Returns R (N,4,3,3), t (N,4,3) (unused slots NaN) and
+ * n (N,) intp.  The loop runs here, without the GIL.
+ */
+#include "p3p.h"
 
+PyDoc_STRVAR(core_p3p_batch_doc,
+"p3p_batch(variant, bearings, geometry) -> (R, t, n)\n\n"
+"variant: 'kneip', 'kneip_normalized', 'kneip_orthogonal' or 'kneip_square'.\n"
+"bearings (Mf, 9), geometry (Mg, k) float64 with Mf, Mg in {1, N}; k = 9 (points),\n"
+"2 (a, b) or 1 (a).  R (N,4,3,3), t (N,4,3) NaN beyond n (N,).");
+
+static PyObject *core_p3p_batch(PyObject *self, PyObject *args)
+{
+    const char *variant;
+    PyObject *fo, *go;
+    PyArrayObject *fa = NULL, *ga = NULL, *Ra = NULL, *ta = NULL, *na = NULL;
+    int kind, k;
+    npy_intp Mf, Mg, N, m, dims[4];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "sOO", &variant, &fo, &go)) return NULL;
+    if (strcmp(variant, "kneip") == 0) { kind = 0; k = 9; }
+    else if (strcmp(variant, "kneip_normalized") == 0) { kind = 1; k = 9; }
+    else if (strcmp(variant, "kneip_orthogonal") == 0) { kind = 2; k = 2; }
+    else if (strcmp(variant, "kneip_square") == 0) { kind = 3; k = 1; }
+    else {
+        PyErr_Format(PyExc_ValueError, "unknown P3P variant '%s'", variant);
+        return NULL;
+    }
+    fa = (PyArrayObject *)PyArray_FROMANY(fo, NPY_DOUBLE, 2, 2, NPY_ARRAY_IN_ARRAY);
+    if (!fa) goto fail;
+    ga = (PyArrayObject *)PyArray_FROMANY(go, NPY_DOUBLE, 2, 2, NPY_ARRAY_IN_ARRAY);
+    if (!ga) goto fail;
+    if (PyArray_DIM(fa, 1) != 9 || PyArray_DIM(ga, 1) != k) {
+        PyErr_Format(PyExc_ValueError, "p3p_batch: bearings must be (M, 9) and geometry (M, %d)", k);
+        goto fail;
+    }
+    Mf = PyArray_DIM(fa, 0);
+    Mg = PyArray_DIM(ga, 0);
+    N = Mf > Mg ? Mf : Mg;
+    if ((Mf != 1 && Mf != N) || (Mg != 1 && Mg != N) || Mf == 0 || Mg == 0) {
+        if (Mf == 0 || Mg == 0) N = 0;
+        else {
+            PyErr_SetString(PyExc_ValueError, "p3p_batch: batch sizes must be 1 or equal");
+            goto fail;
+        }
+    }
+    dims[0] = N; dims[1] = OP_P3P_MAX_SOLUTIONS; dims[2] = 3; dims[3] = 3;
+    Ra = (PyArrayObject *)PyArray_SimpleNew(4, dims, NPY_DOUBLE);
+    ta = (PyArrayObject *)PyArray_SimpleNew(3, dims, NPY_DOUBLE);
+    na = (PyArrayObject *)PyArray_SimpleNew(1, dims, NPY_INTP);
+    if (!Ra || !ta || !na) goto fail;
+    {
+        const double *f = (const double *)PyArray_DATA(fa), *g = (const double *)PyArray_DATA(ga);
+        double *R = (double *)PyArray_DATA(Ra), *t = (double *)PyArray_DATA(ta);
+        npy_intp *n = (npy_intp *)PyArray_DATA(na);
+        const npy_intp sf = (Mf == 1) ? 0 : 9, sg = (Mg == 1) ? 0 : k;
+        op_orthogonal_geometry geo;
+        Py_BEGIN_ALLOW_THREADS
+        if (kind == 2 && Mg == 1) op_orthogonal_geometry_init(&geo, g[0], g[1]);
+        for (m = 0; m < N; m++) {
+            const double *fm = f + sf * m, *gm = g + sg * m;
+            double *Rm = R + 36 * m, *tm = t + 12 * m;
+            int c, s;
+            switch (kind) {
+            case 0: s = op_p3p_kneip(fm, gm, Rm, tm); break;
+            case 1: s = op_p3p_kneip_normalized(fm, gm, Rm, tm); break;
+            case 2:
+                if (Mg != 1) op_orthogonal_geometry_init(&geo, gm[0], gm[1]);
+                s = op_p3p_kneip_orthogonal(fm, &geo, Rm, tm);
+                break;
+            default: s = op_p3p_kneip_square(fm, gm[0], Rm, tm); break;
+            }
+            n[m] = s;
+            for (c = 9 * s; c < 36; c++) Rm[c] = NAN;
+            for (c = 3 * s; c < 12; c++) tm[c] = NAN;
+        }
+        Py_END_ALLOW_THREADS
+    }
+    Py_DECREF(fa);
+    Py_DECREF(ga);
+    return Py_BuildValue("NNN", Ra, ta, na);
+fail:
+    Py_XDECREF(fa);
+    Py_XDECREF(ga);
+    Py_XDECREF(Ra);
+    Py_XDECREF(ta);
+    Py_XDECREF(na);
+    return NULL;
+}
 /* ===== end section: P3P ===== */
 
 /* ===== section: OLAE and pose ===== */
@@ -618,6 +710,7 @@ fail:
 
 static PyMethodDef core_methods[] = {
     /* ----- methods: P3P ----- */
+    {"p3p_batch", core_p3p_batch, METH_VARARGS, core_p3p_batch_doc},
     /* ----- methods: OLAE and pose ----- */
     {"olae", core_olae, METH_VARARGS, core_olae_doc},
     {"olae_target_init", core_olae_target_init, METH_VARARGS, core_olae_target_init_doc},
