@@ -422,7 +422,7 @@ def _time_p3p_c(f, P, u, reps, rounds, variants):
     res = {}
     for k, v in enumerate(variants):
         col = ns[:, k]
-        res[v] = {"ns_mean": float(col.mean()), "ns_median": float(np.median(col)), "ns_min": float(col.min()),
+        res[v] = {"ns": float(col.min()), "ns_mean": float(col.mean()), "ns_median": float(np.median(col)), "ns_min": float(col.min()),
                   "ns_rounds": [float(x) for x in col]}
     return res, float(chk)
 
@@ -448,7 +448,9 @@ def run_time(cfg: Config, prog: Progress) -> dict:
 
     out = {"method": ("ns per solve, clock_gettime(CLOCK_MONOTONIC) around the C loop "
                       "(pipeline._core.bench_p3p / bench_olae); solvers alternated A,B,C,D,A,B,... "
-                      f"for {cfg.rounds} rounds; mean of the rounds (min and per-round values in JSON)"),
+                      f"for {cfg.rounds} rounds. ns = the least disturbed (minimum) round, % reductions from "
+                      "those; the median round beside it; per-round values in report.json. The thesis averaged "
+                      "its ten MATLAB rounds"),
            "rounds": cfg.rounds, "p3p": {}, "olae": {}, "python": {}, "opencv": {}, "poselib": None}
     have_p3p = _have_core("bench_p3p")
     have_olae = _have_core("bench_olae")
@@ -511,7 +513,7 @@ def run_time(cfg: Config, prog: Progress) -> dict:
             for mode, cm, reps in (("one_problem", cam[:1], cfg.olae_reps_one),
                                    ("100_problems", cam[:100], cfg.olae_reps_many)):
                 ns, _ = _core.bench_olae(body_c, np.ascontiguousarray(cm), int(reps), int(cfg.rounds))
-                res[mode] = {name: {"ns_mean": float(ns[:, k].mean()), "ns_median": float(np.median(ns[:, k])),
+                res[mode] = {name: {"ns": float(ns[:, k].min()), "ns_mean": float(ns[:, k].mean()), "ns_median": float(np.median(ns[:, k])),
                                     "ns_min": float(ns[:, k].min()), "ns_rounds": [float(x) for x in ns[:, k]]}
                              for k, name in enumerate(("olae", "olae_tailored"))}
                 res[mode]["reps"] = reps
@@ -552,7 +554,7 @@ def _time_headline(t: dict) -> dict:
     h = {}
     b3 = t["p3p"].get("3", {}).get("batch")
     if b3:
-        k, o = b3["kneip"]["ns_mean"], b3["kneip_orthogonal"]["ns_mean"]
+        k, o = b3["kneip"]["ns"], b3["kneip_orthogonal"]["ns"]
         h["kneip_ns"] = k
         h["kneip_orthogonal_ns"] = o
         h["orthogonal_over_kneip"] = o / k
@@ -560,7 +562,7 @@ def _time_headline(t: dict) -> dict:
         h["orthogonal_ns_ok"] = bool(o <= TARGETS["orthogonal_ns_max"])
     ol = t["olae"].get("rect u=3", {}).get("100_problems")
     if ol:
-        r = ol["olae_tailored"]["ns_mean"] / ol["olae"]["ns_mean"]
+        r = ol["olae_tailored"]["ns"] / ol["olae"]["ns"]
         h["olae_tailored_over_general"] = r
         h["olae_tailored_over_general_ok"] = bool(r <= TARGETS["olae_tailored_over_general_max"])
     return h
@@ -569,7 +571,7 @@ def _time_headline(t: dict) -> dict:
 def time_tables(t: dict, md: bool = False) -> str:
     tab = _md_table if md else _table
     parts = []
-    headers = ["u", "problems", "solver", "ns/solve", "min", "% red.", "thesis ms", "thesis % red."]
+    headers = ["u", "problems", "solver", "ns/solve", "median", "% red.", "thesis % red.", "thesis ms"]
     rows = []
     for u in ("3", "1"):
         res_u = t["p3p"].get(u, {})
@@ -581,14 +583,14 @@ def time_tables(t: dict, md: bool = False) -> str:
             for v in P3P_VARIANTS:
                 if v not in res:
                     continue
-                ns = res[v]["ns_mean"]
+                ns = res[v]["ns"]
                 if v == "kneip":
                     red, thr = "", ""
                 elif v == "kneip_normalized":
-                    red = _pct_reduction(res["kneip"]["ns_mean"], ns)
+                    red = _pct_reduction(res["kneip"]["ns"], ns)
                     thr = th7["reduction_normalized_pct"] if mode == "one_problem" else ""
                 else:
-                    red = _pct_reduction(res["kneip_normalized"]["ns_mean"], ns)
+                    red = _pct_reduction(res["kneip_normalized"]["ns"], ns)
                     thr = ""
                     if mode == "one_problem" and ((u == "3" and v == "kneip_orthogonal") or
                                                   (u == "1" and v == "kneip_square")):
@@ -600,7 +602,7 @@ def time_tables(t: dict, md: bool = False) -> str:
                     thms = th7[v]
                 elif mode == "100_problems" and u == "3" and v in THESIS_TIME["table8"][3]:
                     thms = THESIS_TIME["table8"][3][v]
-                rows.append([u, label, v, _fmt(ns, ".1f"), _fmt(res[v]["ns_min"], ".1f"),
+                rows.append([u, label, v, _fmt(ns, ".1f"), _fmt(res[v]["ns_median"], ".1f"),
                              _fmt(red, ".1f") if red != "" else "", _fmt(thr, ".1f") if thr != "" else "",
                              thms])
     if rows:
@@ -613,7 +615,7 @@ def time_tables(t: dict, md: bool = False) -> str:
             r = res.get(mode)
             if not r:
                 continue
-            g, tl = r["olae"]["ns_mean"], r["olae_tailored"]["ns_mean"]
+            g, tl = r["olae"]["ns"], r["olae_tailored"]["ns"]
             thesis = None
             if label.startswith("rect"):
                 u = int(label[-1])
@@ -1088,14 +1090,33 @@ def run_pose(cfg: Config, prog: Progress) -> dict:
                     lambda: estimate_pose(b[0], target, visible=vis[0], gauss_newton=gn), cfg.pose_calls)
                 row[label + " median rot deg"] = float(np.nanmedian(e["rot_deg"]))
                 row[label + " median pos"] = float(np.nanmedian(e["pos"]))
+                if _have_core("bench_pose"):
+                    from . import _core
+                    from .solve import _target_blob
+
+                    m = min(b.shape[0], 1000)
+                    reps = max(1, cfg.pose_frames // m)
+                    ns, _ = _core.bench_pose(_target_blob(target), np.ascontiguousarray(b[:m]),
+                                             np.ascontiguousarray(vis[:m], dtype=np.uint8), 1 if gn else 0,
+                                             reps, cfg.rounds)
+                    row[label + " C loop ns/frame"] = float(ns.min())
         idx = np.flatnonzero(vis[0])
         obj = np.ascontiguousarray(P[idx])
         img = np.ascontiguousarray(uv[0, idx])
-        if nvis == 4:
-            row["cv2.solvePnP AP3P per call ns"] = _per_call_ns(
-                lambda: cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_AP3P), cfg.pose_calls)
-        row["cv2.solvePnP SQPNP per call ns"] = _per_call_ns(
-            lambda: cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_SQPNP), cfg.pose_calls)
+        flags = [("AP3P", cv2.SOLVEPNP_AP3P)] if nvis == 4 else []
+        flags.append(("SQPNP", cv2.SOLVEPNP_SQPNP))
+        for name, flag in flags:
+            row[f"cv2.solvePnP {name} per call ns"] = _per_call_ns(
+                lambda: cv2.solvePnP(obj, img, K, dist, flags=flag), cfg.pose_calls)
+            m = min(b.shape[0], 1000)
+            Rs, ts = np.full((m, 3, 3), np.nan), np.full((m, 3), np.nan)
+            for i in range(m):
+                ok, rv, tv = cv2.solvePnP(obj, np.ascontiguousarray(uv[i, idx]), K, dist, flags=flag)
+                if ok:
+                    Rs[i], ts[i] = _cv_pose(rv, tv)
+            e = speed_terms(Rs, ts, Rt[:m], tt[:m])
+            row[f"cv2.solvePnP {name} median rot deg"] = float(np.nanmedian(e["rot_deg"]))
+            row[f"cv2.solvePnP {name} median pos"] = float(np.nanmedian(e["pos"]))
         out["rows"].append(row)
         prog.step(f"pose {nvis} visible", 3)
     return out
@@ -1184,11 +1205,11 @@ def _plots(report: dict, folder: str) -> list[str]:
             for v, r in tm["p3p"].get(u, {}).get("batch", {}).items():
                 if isinstance(r, dict):
                     labels.append(f"{v}\nu={u}")
-                    vals.append(r["ns_mean"])
+                    vals.append(r["ns"])
         for k, r in tm["olae"].items():
             if r.get("100_problems"):
                 labels += [f"olae\n{k}", f"olae_tailored\n{k}"]
-                vals += [r["100_problems"]["olae"]["ns_mean"], r["100_problems"]["olae_tailored"]["ns_mean"]]
+                vals += [r["100_problems"]["olae"]["ns"], r["100_problems"]["olae_tailored"]["ns"]]
         fig, ax = plt.subplots(figsize=(max(8, len(vals) * 0.9), 4.5))
         ax.bar(range(len(vals)), vals)
         ax.set_xticks(range(len(vals)))
@@ -1285,6 +1306,8 @@ class _Staging:
             raise UserError(f"--out {out}: exists and is not a directory")
         anc = self.out if os.path.isdir(self.out) else os.path.dirname(self.out)
         while not os.path.isdir(anc):
+            if os.path.exists(anc):
+                raise UserError(f"--out {out}: {anc} is a file, not a directory")
             parent = os.path.dirname(anc)
             if parent == anc:
                 break

@@ -706,6 +706,98 @@ fail:
 }
 #endif /* OP_BENCH_HAVE_OLAE */
 
+#if defined(__has_include)
+#  if __has_include("pose.h") && __has_include("pose.c") && defined(OP_BENCH_HAVE_P3P)
+#    include "pose.h"
+#    define OP_BENCH_HAVE_POSE 1
+#  endif
+#endif
+
+#ifdef OP_BENCH_HAVE_POSE
+PyDoc_STRVAR(bench_pose_doc,
+"bench_pose(target, bearings, visible, flags, reps, rounds) -> (ns, checksum)\n\n"
+"target: the blob of pose_target_init; bearings (M, N, 3) float64; visible\n"
+"(M, N) uint8; flags as estimate_pose (1 = Gauss-Newton).  Runs\n"
+"op_estimate_pose over the M frames `reps` times per round; ns per frame,\n"
+"shape (rounds,).");
+
+static PyObject *bench_pose(PyObject *self, PyObject *args)
+{
+    PyObject *to, *fo, *vo;
+    int flags;
+    Py_ssize_t reps, rounds;
+    PyArrayObject *fa = NULL, *va = NULL, *out = NULL;
+    const op_pose_target *tg;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOinn", &to, &fo, &vo, &flags, &reps, &rounds)) return NULL;
+    if (reps < 1 || rounds < 1) {
+        PyErr_SetString(PyExc_ValueError, "reps and rounds must be >= 1");
+        return NULL;
+    }
+    if (!PyArray_Check(to) || PyArray_TYPE((PyArrayObject *)to) != NPY_DOUBLE ||
+        !PyArray_IS_C_CONTIGUOUS((PyArrayObject *)to) ||
+        PyArray_NBYTES((PyArrayObject *)to) < (npy_intp)sizeof(op_pose_target)) {
+        PyErr_SetString(PyExc_TypeError, "target: not a pose target (use pose_target_init)");
+        return NULL;
+    }
+    tg = (const op_pose_target *)PyArray_DATA((PyArrayObject *)to);
+    if (tg->n < 4 || tg->n > OP_POSE_MAX_POINTS || tg->ntriples < 1 || tg->ntriples > OP_POSE_MAX_TRIPLES) {
+        PyErr_SetString(PyExc_ValueError, "target: corrupt pose target");
+        return NULL;
+    }
+    {
+        npy_intp tailf[2] = {tg->n, 3};
+        fa = op_bench_array(fo, 3, tailf, "bearings");
+    }
+    if (!fa) return NULL;
+    va = (PyArrayObject *)PyArray_FROMANY(vo, NPY_UINT8, 2, 2, NPY_ARRAY_IN_ARRAY);
+    if (!va) goto fail;
+    if (PyArray_DIM(va, 0) != PyArray_DIM(fa, 0) || PyArray_DIM(va, 1) != tg->n) {
+        PyErr_SetString(PyExc_ValueError, "visible must have shape (M, N) like the bearings");
+        goto fail;
+    }
+    {
+        const npy_intp M = PyArray_DIM(fa, 0);
+        const int N = tg->n;
+        const double *f = (const double *)PyArray_DATA(fa);
+        const unsigned char *vis = (const unsigned char *)PyArray_DATA(va);
+        npy_intp dims[1];
+        double *res, chk = 0.0;
+        Py_ssize_t r;
+        dims[0] = (npy_intp)rounds;
+        out = (PyArrayObject *)PyArray_SimpleNew(1, dims, NPY_DOUBLE);
+        if (!out) goto fail;
+        res = (double *)PyArray_DATA(out);
+        Py_BEGIN_ALLOW_THREADS
+        for (r = 0; r < rounds; r++) {
+            double R[9], t[3], rms, resid[OP_POSE_MAX_POINTS], t0, t1;
+            int triple[3], ncand;
+            npy_intp m;
+            Py_ssize_t rep;
+            t0 = op_bench_now_ns();
+            for (rep = 0; rep < reps; rep++)
+                for (m = 0; m < M; m++) {
+                    int ok = op_estimate_pose(tg, f + 3 * N * m, vis + N * m, flags, R, t, triple, &ncand,
+                                              &rms, resid);
+                    chk += ok;
+                    if (ok) chk += t[2];
+                }
+            t1 = op_bench_now_ns();
+            res[r] = (t1 - t0) / ((double)M * (double)reps);
+        }
+        Py_END_ALLOW_THREADS
+        Py_DECREF(fa);
+        Py_DECREF(va);
+        return Py_BuildValue("Nd", (PyObject *)out, chk);
+    }
+fail:
+    Py_XDECREF(fa);
+    Py_XDECREF(va);
+    Py_XDECREF(out);
+    return NULL;
+}
+#endif /* OP_BENCH_HAVE_POSE */
+
 /* ===== end section: bench ===== */
 
 static PyMethodDef core_methods[] = {
@@ -725,6 +817,9 @@ static PyMethodDef core_methods[] = {
 #endif
 #ifdef OP_BENCH_HAVE_OLAE
     {"bench_olae", bench_olae, METH_VARARGS, bench_olae_doc},
+#endif
+#ifdef OP_BENCH_HAVE_POSE
+    {"bench_pose", bench_pose, METH_VARARGS, bench_pose_doc},
 #endif
     {NULL, NULL, 0, NULL}
 };
