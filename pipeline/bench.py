@@ -323,6 +323,26 @@ def _cv_p3p_candidates(bearings, points3, flag):
 HIST_BINS = np.arange(-17.0, 3.01, 0.25)
 
 
+def _poselib_candidates(bearings, points3):
+    """poselib.p3p per trial (optional extra); (None, None, None) when poselib is not installed."""
+    try:
+        import poselib
+    except ImportError:
+        return None, None, None
+    N = bearings.shape[0]
+    R = np.full((N, 4, 3, 3), np.nan)
+    t = np.full((N, 4, 3), np.nan)
+    n = np.zeros(N, dtype=int)
+    X = np.ascontiguousarray(points3, dtype=np.float64)
+    for i in range(N):
+        sols = poselib.p3p(np.ascontiguousarray(bearings[i]), X)[:4]
+        for s_, pose in enumerate(sols):
+            R[i, s_] = pose.R
+            t[i, s_] = pose.t
+        n[i] = len(sols)
+    return R, t, n
+
+
 def _hist(err: np.ndarray) -> list[int]:
     """Counts of log10(error) in HIST_BINS (errors below 1e-17 in the first bin, above 1e3 or none in the last)."""
     with np.errstate(divide="ignore"):
@@ -373,8 +393,14 @@ def run_accuracy(cfg: Config, prog: Progress) -> dict:
         idx = np.flatnonzero(front)
         if cfg.cv_trials is not None:
             idx = idx[: cfg.cv_trials]
-        for name, flag in (("cv2.solveP3P AP3P", cv2.SOLVEPNP_AP3P), ("cv2.solveP3P P3P", cv2.SOLVEPNP_P3P)):
-            R, t, n = _cv_p3p_candidates(f[idx], pts[0, :3], flag)
+        for name, flag in (("cv2.solveP3P AP3P", cv2.SOLVEPNP_AP3P), ("cv2.solveP3P P3P", cv2.SOLVEPNP_P3P),
+                           ("poselib.p3p", None)):
+            if flag is None:
+                R, t, n = _poselib_candidates(f[idx], pts[0, :3])
+                if R is None:
+                    continue
+            else:
+                R, t, n = _cv_p3p_candidates(f[idx], pts[0, :3], flag)
             err = worst_corner_error(R, t, n, Rt[idx], tt[idx], pts[idx])
             out["rows"].append({"u": u, "solver": name, "subset": "front", **_stats(err)})
             hist[name + " (in front)"] = _hist(err)
@@ -492,9 +518,7 @@ def run_time(cfg: Config, prog: Progress) -> dict:
         poselib = None
     if poselib is not None and hasattr(poselib, "p3p"):
         try:
-            xs = [np.array(v) for v in f1]
-            Xs = [np.array(v) for v in P1]
-            out["poselib"] = {"poselib.p3p per call": _per_call_ns(lambda: poselib.p3p(xs, Xs), cfg.py_calls),
+            out["poselib"] = {"poselib.p3p per call": _per_call_ns(lambda: poselib.p3p(f1, P1), cfg.py_calls),
                               "version": getattr(poselib, "__version__", "installed")}
         except Exception as exc:  # an API we don't know: say so rather than fail the run
             out["poselib"] = {"error": f"{type(exc).__name__}: {exc}"}
