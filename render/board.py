@@ -62,7 +62,7 @@ class RayMap:
 
 
 def view_pose(board, camera: Camera, rng: np.random.Generator, cell: tuple[float, float],
-              size_range=(0.3, 0.6), tilt_range_deg=(10.0, 50.0), max_tries: int = 400):
+              size_range=(0.35, 0.65), tilt_range_deg=(25.0, 55.0), max_tries: int = 400):
     """A realistic board pose whose whole paper is in the image.
 
     The board centre aims at a random point of the image cell ``cell``

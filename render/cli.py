@@ -91,6 +91,8 @@ def add_parser(subparsers) -> None:
     g.add_argument("--emitter-peak", type=float, default=0.5, metavar="FRAC",
                    help="emitter spot peak at exposure 1, fraction of full scale [0.5]")
     g = p.add_argument_group("dataset")
+    g.add_argument("--png-level", type=int, default=1, choices=range(10), metavar="L",
+                   help="PNG compression: 0 stored, 1 fast [1], 2-9 smaller and slower")
     g.add_argument("--seed", type=int, default=0, help="random seed [0]")
     g.add_argument("--jobs", "-j", type=int, default=1, metavar="J", help="worker processes [1]")
     g.add_argument("--resume", action="store_true", help="keep complete frames already in OUT_DIR/frames")
@@ -127,7 +129,7 @@ def run(args) -> int:
     from pipeline.target import load_target
 
     from . import gl
-    from .dataset import SceneConfig, render_frames, shard_frames, write_groundtruth
+    from .dataset import FrameRenderer, SceneConfig, render_frames, shard_frames, write_groundtruth
     from .sensor import Sensor
     from .trajectory import check_trajectory, make_trajectory
 
@@ -158,7 +160,8 @@ def run(args) -> int:
                       sensor=Sensor(args.exposure, args.noise, args.full_well, args.bit_depth),
                       seed=args.seed, fps=args.fps, colour=args.colour, psf_sigma=args.psf_sigma,
                       emitter_peak=args.emitter_peak, sun_az_el_deg=tuple(args.sun),
-                      sun_intensity=args.sun_intensity, stars=args.stars, glints=args.glints, earth=args.earth)
+                      sun_intensity=args.sun_intensity, stars=args.stars, glints=args.glints, earth=args.earth,
+                      png_level=args.png_level)
     options = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items() if k not in _RUN_ONLY}
 
     out = args.out_dir
@@ -181,9 +184,17 @@ def run(args) -> int:
             diff = sorted(k for k in set(old) | set(options) if old.get(k) != json.loads(json.dumps(options)).get(k))
             raise UserError(f"{out} holds a render with different options ({', '.join(diff)}); "
                             "use the same options to --resume, or a new folder")
-    write_groundtruth(out, cfg, options)
-    frames = shard_frames(cfg.n_frames, args.shard)
-    res = render_frames(cfg, out, list(frames), jobs=args.jobs, resume=args.resume, progress=not args.quiet)
+    frames = list(shard_frames(cfg.n_frames, args.shard))
+    renderer = None
+    if args.jobs == 1:
+        renderer = FrameRenderer(cfg)  # OpenGL trouble shows here, before anything is written
+    try:
+        write_groundtruth(out, cfg, options)
+        res = render_frames(cfg, out, frames, jobs=args.jobs, resume=args.resume, progress=not args.quiet,
+                            renderer=renderer)
+    finally:
+        if renderer is not None:
+            renderer.close()
     what = f"shard {args.shard[0]}/{args.shard[1]}: " if args.shard else ""
     print(f"{what}{res['rendered']} frames rendered, {res['skipped']} already complete, in {out}/frames")
     return 0

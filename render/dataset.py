@@ -53,6 +53,7 @@ class SceneConfig:
     stars: int = 0
     glints: int = 0
     earth: bool = False
+    png_level: int = 1
 
     @property
     def n_frames(self) -> int:
@@ -128,24 +129,24 @@ class FrameRenderer:
             stars = np.zeros_like(bg)
             splat(stars, uv, flux[:, None] * np.clip(tint, 0.5, 1.5), cfg.psf_sigma)
             bg += stars * (1.0 - earth)[..., None] if cfg.earth else stars
-        return bg * np.float32(cfg.sensor.exposure)
+        bg *= np.float32(cfg.sensor.exposure)
+        if not cfg.rgb:
+            import cv2
+
+            bg = cv2.cvtColor(bg, cv2.COLOR_RGB2GRAY)
+        return bg
 
     def render(self, k: int) -> np.ndarray:
         """The image of frame k: (H, W) mono or (H, W, 3) RGB, uint8 / uint16."""
         cfg = self.cfg
         rng = np.random.default_rng(np.random.SeedSequence([int(cfg.seed), int(k)]))
         R, t = cfg.R[k], cfg.t[k]
-        rad, cover = self.body.render(R, t)
+        rad, cover = self.body.render(R, t, mono=not cfg.rgb)
         gain = np.float32(cfg.sensor.exposure * cfg.body_gain)
         signal = rad * gain if gain != 1 else rad
         if self.background is not None:
-            signal = signal + self.background * (1.0 - cover)[..., None]
-        if not cfg.rgb:
-            import cv2
-
-            signal = cv2.cvtColor(np.ascontiguousarray(signal, dtype=np.float32), cv2.COLOR_RGB2GRAY)
-        else:
-            signal = np.ascontiguousarray(signal, dtype=np.float32)
+            bg = self.background
+            signal = signal + (bg * (1.0 - cover) if bg.ndim == 2 else bg * (1.0 - cover)[..., None])
         flux = cfg.emitter_flux() * cfg.sensor.exposure
         # glints: false blobs where the sun catches an edge of the body
         if cfg.glints:
@@ -167,13 +168,25 @@ class FrameRenderer:
         self.body.close()
 
 
-def write_image(path: str, img: np.ndarray) -> None:
+def png_params(level: int = 1) -> list:
+    """cv2.imwrite flags: 0 stored, 1 fast (Huffman only, no filter: noisy frames barely compress
+    further), 2..9 zlib level with adaptive filters (smaller, slower)."""
+    import cv2
+
+    if level <= 1:
+        return [cv2.IMWRITE_PNG_COMPRESSION, level, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,
+                cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY if level else
+                cv2.IMWRITE_PNG_STRATEGY_DEFAULT]
+    return [cv2.IMWRITE_PNG_COMPRESSION, level]
+
+
+def write_image(path: str, img: np.ndarray, level: int = 1) -> None:
     """PNG (8/16 bit), written to a temporary name in the same folder and renamed."""
     import cv2
 
     tmp = os.path.join(os.path.dirname(path), f".{os.path.basename(path)}.tmp{os.getpid()}.png")
     out = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    if not cv2.imwrite(tmp, out, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+    if not cv2.imwrite(tmp, out, png_params(level)):
         raise OSError(f"cannot write {tmp}")
     os.replace(tmp, path)
 
@@ -211,17 +224,26 @@ def write_groundtruth(out_dir: str, cfg: SceneConfig, options: dict) -> None:
 
 _worker: FrameRenderer | None = None
 _worker_dir: str | None = None
+_worker_error: BaseException | None = None
 
 
 def _init_worker(cfg: SceneConfig, frames_dir: str) -> None:
-    global _worker, _worker_dir
-    _worker = FrameRenderer(cfg)
+    # never raise here: a Pool whose initializer fails respawns workers forever
+    global _worker, _worker_dir, _worker_error
     _worker_dir = frames_dir
+    # one rasteriser thread per worker: J processes already use the cores (same pixels either way)
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    try:
+        _worker = FrameRenderer(cfg)
+    except BaseException as exc:  # noqa: BLE001 - re-raised by _render_one in the parent
+        _worker_error = exc
 
 
 def _render_one(k: int) -> int:
+    if _worker_error is not None:
+        raise _worker_error
     img = _worker.render(k)
-    write_image(os.path.join(_worker_dir, frame_name(k)), img)
+    write_image(os.path.join(_worker_dir, frame_name(k)), img, _worker.cfg.png_level)
     return k
 
 
@@ -234,8 +256,12 @@ def shard_frames(n: int, shard: tuple[int, int] | None) -> range:
 
 
 def render_frames(cfg: SceneConfig, out_dir: str, frames, jobs: int = 1, resume: bool = False,
-                  progress: bool = True) -> dict:
-    """Render ``frames`` (indices) into ``out_dir/frames``; returns counts {rendered, skipped}."""
+                  progress: bool = True, renderer: FrameRenderer | None = None) -> dict:
+    """Render ``frames`` (indices) into ``out_dir/frames``; returns counts {rendered, skipped}.
+
+    ``renderer``: an already made FrameRenderer to use in this process (jobs == 1).
+    """
+    global _worker, _worker_dir
     from tqdm import tqdm
 
     frames_dir = os.path.join(out_dir, "frames")
@@ -245,14 +271,13 @@ def render_frames(cfg: SceneConfig, out_dir: str, frames, jobs: int = 1, resume:
     bar = tqdm(total=len(todo), unit="frame", desc="render", disable=not progress or not todo,
                file=sys.stderr, dynamic_ncols=True)
     try:
-        if jobs <= 1 or len(todo) <= 1:
-            _init_worker(cfg, frames_dir)
-            try:
-                for k in todo:
-                    _render_one(k)
-                    bar.update(1)
-            finally:
-                _worker.close()
+        if jobs <= 1 or len(todo) <= 1 or renderer is not None:
+            if renderer is None:
+                renderer = FrameRenderer(cfg)
+            _worker, _worker_dir = renderer, frames_dir
+            for k in todo:
+                _render_one(k)
+                bar.update(1)
         else:
             import multiprocessing as mp
 

@@ -89,16 +89,16 @@ class DistortionMap:
         pad = 2.0
         xmin, xmax = float(np.min(x[ok])), float(np.max(x[ok]))
         ymin, ymax = float(np.min(y[ok])), float(np.max(y[ok]))
-        f = min(camera.fx, camera.fy)
-        s = min(1.0, max_scale * W / ((xmax - xmin) * f + 2 * pad), max_scale * H / ((ymax - ymin) * f + 2 * pad))
-        fp = f * s
-        Wp = int(math.ceil((xmax - xmin) * fp + 2 * pad)) + 1
-        Hp = int(math.ceil((ymax - ymin) * fp + 2 * pad)) + 1
-        cxp, cyp = pad - xmin * fp, pad - ymin * fp
-        self.K_pin = np.array([[fp, 0, cxp], [0, fp, cyp], [0, 0, 1.0]])
+        fx, fy = camera.fx, camera.fy
+        s = min(1.0, max_scale * W / ((xmax - xmin) * fx + 2 * pad), max_scale * H / ((ymax - ymin) * fy + 2 * pad))
+        fxp, fyp = fx * s, fy * s
+        Wp = int(math.ceil((xmax - xmin) * fxp + 2 * pad)) + 1
+        Hp = int(math.ceil((ymax - ymin) * fyp + 2 * pad)) + 1
+        cxp, cyp = pad - xmin * fxp, pad - ymin * fyp
+        self.K_pin = np.array([[fxp, 0, cxp], [0, fyp, cyp], [0, 0, 1.0]])
         self.size = (Wp, Hp)
-        mx = np.where(ok, fp * x + cxp, -10.0)
-        my = np.where(ok, fp * y + cyp, -10.0)
+        mx = np.where(ok, fxp * x + cxp, -10.0)
+        my = np.where(ok, fyp * y + cyp, -10.0)
         self.map_x = mx.astype(np.float32)
         self.map_y = my.astype(np.float32)
         # fixed-point maps: faster remap, same result in every process
@@ -137,12 +137,15 @@ class BodyRenderer:
         Wp, Hp = self.dmap.size
         self.scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[ambient] * 3)
         cxg, cyg = gl_principal_point(Kp[0, 2], Kp[1, 2])
-        cam = pyrender.IntrinsicsCamera(Kp[0, 0], Kp[1, 1], cxg, cyg, znear=znear, zfar=zfar)
-        self.scene.add(cam, pose=CV_TO_GL)
+        self.cam = pyrender.IntrinsicsCamera(Kp[0, 0], Kp[1, 1], cxg, cyg, znear=znear, zfar=zfar)
+        self.znear = znear
+        self.scene.add(self.cam, pose=CV_TO_GL)
         self.scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=sun_intensity),
                        pose=_look_pose(sun_direction(*sun_az_el_deg)))
         self.body = None
         if box is not None:
+            h = np.maximum(np.asarray(box, float), 1e-4) / 2
+            self._corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * h
             sides, caps = box_mesh(box)
             meshes = []
             for tm, (rgb, metal, rough) in ((sides, SOLAR_PANEL), (caps, ALUMINIUM)):
@@ -154,19 +157,52 @@ class BodyRenderer:
         self.renderer = offscreen_renderer(Wp, Hp)
         self._flags = pyrender.RenderFlags.RGBA
 
-    def render(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Radiance ``(H, W, 3)`` float32 in [0, 1] and coverage ``(H, W)`` float32 for pose ``(R, t)``."""
+    def _crop(self, R, t):
+        """Pinhole-image rectangle (x0, y0, w, h) holding the whole body, or None when it is all off-image.
+
+        Rendering only this window (the principal point shifted by whole pixels,
+        so the pixel grid is unchanged) is what makes far targets cheap.
+        """
+        Wp, Hp = self.dmap.size
+        Xc = self._corners @ np.asarray(R, float).T + np.asarray(t, float)
+        if np.any(Xc[:, 2] <= 2 * self.znear):
+            return 0, 0, Wp, Hp
+        Kp = self.dmap.K_pin
+        u = Kp[0, 0] * Xc[:, 0] / Xc[:, 2] + Kp[0, 1] * Xc[:, 1] / Xc[:, 2] + Kp[0, 2]
+        v = Kp[1, 1] * Xc[:, 1] / Xc[:, 2] + Kp[1, 2]
+        x0, x1 = max(0, int(math.floor(u.min())) - 2), min(Wp, int(math.ceil(u.max())) + 3)
+        y0, y1 = max(0, int(math.floor(v.min())) - 2), min(Hp, int(math.ceil(v.max())) + 3)
+        if x0 >= x1 or y0 >= y1:
+            return None
+        q = 64  # few distinct framebuffer sizes
+        w, h = min(Wp, -(-(x1 - x0) // q) * q), min(Hp, -(-(y1 - y0) // q) * q)
+        return min(x0, Wp - w), min(y0, Hp - h), w, h
+
+    def render(self, R: np.ndarray, t: np.ndarray, mono: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Linear radiance ``(H, W, 3)`` float32 in [0, 1] (``(H, W)`` when ``mono``) and coverage ``(H, W)``."""
+        import cv2
+
         W, H = self.camera.width, self.camera.height
-        if self.body is None:
-            return np.zeros((H, W, 3), np.float32), np.zeros((H, W), np.float32)
+        crop = self._crop(R, t) if self.body is not None else None
+        if crop is None:
+            shape = (H, W) if mono else (H, W, 3)
+            return np.zeros(shape, np.float32), np.zeros((H, W), np.float32)
+        x0, y0, w, h = crop
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R, t
         self.scene.set_pose(self.body, T)
+        Kp = self.dmap.K_pin
+        self.cam.cx, self.cam.cy = gl_principal_point(Kp[0, 2] - x0, Kp[1, 2] - y0)
+        self.renderer.viewport_width, self.renderer.viewport_height = w, h
         rgba, _depth = self.renderer.render(self.scene, flags=self._flags)
-        rgba = self.dmap.remap(np.ascontiguousarray(rgba))
+        Wp, Hp = self.dmap.size
+        canvas = np.zeros((Hp, Wp, 4), np.uint8)
+        canvas[y0:y0 + h, x0:x0 + w] = rgba
+        canvas = self.dmap.remap(canvas)
         # pyrender's shader writes display values (gamma 1/2.2); undo it for a linear sensor
-        rad = _LINEAR_LUT[rgba[..., :3]]
-        return rad, rgba[..., 3].astype(np.float32) * np.float32(1.0 / 255.0)
+        colour = cv2.cvtColor(canvas, cv2.COLOR_RGBA2GRAY) if mono else np.ascontiguousarray(canvas[..., :3])
+        rad = cv2.LUT(colour, _LINEAR_LUT)
+        return rad, canvas[..., 3].astype(np.float32) * np.float32(1.0 / 255.0)
 
     def close(self) -> None:
         try:

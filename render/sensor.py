@@ -37,14 +37,21 @@ class Sensor:
 
     def capture(self, signal: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Signal (already multiplied by the exposure) -> uint8 / uint16 image, same shape."""
-        x = np.asarray(signal, dtype=np.float32)
+        x = np.array(signal, dtype=np.float32)  # a copy: the caller's signal stays untouched
         if not self.noiseless:
-            var = np.full(x.shape, np.float32((self.read_noise_dn / 255.0) ** 2), dtype=np.float32)
-            if self.full_well > 0:
-                var += np.maximum(x, 0) * np.float32(1.0 / self.full_well)
+            r2 = np.float32((self.read_noise_dn / 255.0) ** 2)
             noise = rng.standard_normal(x.shape, dtype=np.float32)
-            x = x + noise * np.sqrt(var)
-        np.clip(x, 0.0, 1.0, out=x)
-        x *= np.float32(self.max_value)
+            if self.full_well > 0:
+                sd = np.maximum(x, 0)
+                sd *= np.float32(1.0 / self.full_well)
+                sd += r2
+                np.sqrt(sd, out=sd)
+                noise *= sd
+            else:
+                noise *= np.sqrt(r2)
+            x += noise
+        top = np.float32(self.max_value)
+        x *= top
         x += np.float32(0.5)
+        np.clip(x, 0.0, top + np.float32(0.25), out=x)
         return x.astype(np.uint8 if self.bit_depth == 8 else np.uint16)

@@ -202,10 +202,10 @@ def test_emitter_behind_body_is_absent_and_not_visible():
     fr = FrameRenderer(cfg)
     try:
         img = fr.render(0).astype(float)
-        body_rgb, cover = fr.body.render(R, t)
+        body_mono, cover = fr.body.render(R, t, mono=True)
     finally:
         fr.close()
-    body = np.round(np.clip(cv2.cvtColor(body_rgb, cv2.COLOR_RGB2GRAY), 0, 1) * 65535)
+    body = np.round(np.clip(body_mono, 0, 1) * 65535)
     for i in hidden:
         ui, vi = (int(round(c)) for c in uv[i])
         assert cover[vi, ui] > 0.99  # it does project onto the body
