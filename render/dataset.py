@@ -255,6 +255,17 @@ def shard_frames(n: int, shard: tuple[int, int] | None) -> range:
     return range((K - 1) * n // N, K * n // N)
 
 
+def _remove_stale_temporaries(frames_dir: str, todo) -> None:
+    """Temporaries a killed run left for the frames we are about to render (never other shards')."""
+    mine = {f".{frame_name(k)}.tmp" for k in todo}
+    for f in os.listdir(frames_dir):
+        if f.startswith(".") and f[:f.find(".tmp") + 4] in mine:
+            try:
+                os.remove(os.path.join(frames_dir, f))
+            except OSError:
+                pass
+
+
 def render_frames(cfg: SceneConfig, out_dir: str, frames, jobs: int = 1, resume: bool = False,
                   progress: bool = True, renderer: FrameRenderer | None = None) -> dict:
     """Render ``frames`` (indices) into ``out_dir/frames``; returns counts {rendered, skipped}.
@@ -267,6 +278,7 @@ def render_frames(cfg: SceneConfig, out_dir: str, frames, jobs: int = 1, resume:
     frames_dir = os.path.join(out_dir, "frames")
     os.makedirs(frames_dir, exist_ok=True)
     todo = [k for k in frames if not (resume and png_complete(os.path.join(frames_dir, frame_name(k))))]
+    _remove_stale_temporaries(frames_dir, todo)
     skipped = len(frames) - len(todo)
     bar = tqdm(total=len(todo), unit="frame", desc="render", disable=not progress or not todo,
                file=sys.stderr, dynamic_ncols=True)
