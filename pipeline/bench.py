@@ -600,10 +600,12 @@ def time_tables(t: dict, md: bool = False) -> str:
     for u in ("3", "1"):
         res_u = t["p3p"].get(u, {})
         th7 = THESIS_TIME["table7"][int(u)]
-        for mode, label in (("one_problem", "1 x reps"), ("100_problems", "100 x reps"), ("batch", "batch")):
+        for mode in ("one_problem", "100_problems", "batch"):
             res = res_u.get(mode)
             if not res:
                 continue
+            label = {"one_problem": f"1 x {res.get('reps', '?')}", "100_problems": f"100 x {res.get('reps', '?')}",
+                     "batch": f"{res.get('size', '?')} distinct"}[mode]
             for v in P3P_VARIANTS:
                 if v not in res:
                     continue
@@ -635,10 +637,11 @@ def time_tables(t: dict, md: bool = False) -> str:
         parts.append(tab(headers, rows))
     rows = []
     for label, res in t["olae"].items():
-        for mode, mlabel in (("one_problem", "1 x reps"), ("100_problems", "100 x reps")):
+        for mode in ("one_problem", "100_problems"):
             r = res.get(mode)
             if not r:
                 continue
+            mlabel = f"{1 if mode == 'one_problem' else 100} x {r.get('reps', '?')}"
             g, tl = r["olae"]["ns"], r["olae_tailored"]["ns"]
             thesis = None
             if label.startswith("rect"):
@@ -862,16 +865,27 @@ def run_noise(cfg: Config, prog: Progress) -> dict:
                           "bounds not applied; see cone_visibility for how often the presets' 85 deg cones "
                           "would leave fewer than 4)"),
            "estimate_pose": estimate_pose is not None, "cells": [], "summary": {}}
-    per_method = {m: {"speed": [], "rot_deg": [], "pos": [], "ns": [], "fail": 0, "n": 0, "skipped": 0}
-                  for m in NOISE_METHODS}
+    per_method = {m: {"speed": [], "rot_deg": [], "pos": [], "ns": [], "fail": 0, "n": 0, "skipped": 0,
+                      "errors": {}} for m in NOISE_METHODS}
     pair = {"olae": [], "gn": []}
     n_vis = []
     n_cone = []
+    c_loop: dict = {}
     for tname in cfg.noise_targets:
         target = load_target(tname)
         P = target.positions
         faces = _box_faces(target)
         cases = _noise_cases(cfg, target, camera, rng)
+        if estimate_pose is not None and _have_core("bench_pose"):
+            from . import _core
+            from .solve import _target_blob
+
+            ok4 = [c for c in cases if c["vis"].sum() >= 4]
+            bb = np.ascontiguousarray([c["b"] for c in ok4])
+            vv = np.ascontiguousarray([c["vis"] for c in ok4], dtype=np.uint8)
+            for m, flag in (("P3P + OLAE", 0), ("P3P + OLAE + GN", 1)):
+                ns, _ = _core.bench_pose(_target_blob(target), bb, vv, flag, 1, 3)
+                c_loop.setdefault(m, []).append((float(ns.min()), len(ok4)))
         cells: dict = {}
         for ci, cs in enumerate(cases):
             vis, uv, b = cs["vis"], cs["uv"], cs["b"]
@@ -884,8 +898,11 @@ def run_noise(cfg: Config, prog: Progress) -> dict:
                 t0 = time.perf_counter_ns()
                 try:
                     r = fn()
-                except cv2.error:
+                except cv2.error as exc:  # OpenCV refuses some inputs with an assertion: count why
                     r = None
+                    msg = str(exc).strip().splitlines()[-1][:160]
+                    errs = per_method[name]["errors"]
+                    errs[msg] = errs.get(msg, 0) + 1
                 dt = time.perf_counter_ns() - t0
                 results[name] = (r, dt)
 
@@ -971,7 +988,11 @@ def run_noise(cfg: Config, prog: Progress) -> dict:
             "median_speed": float(np.median(pm["speed"])) if pm["speed"] else None,
             "mean_speed": float(np.mean(pm["speed"])) if pm["speed"] else None,
             "median_ns_per_estimate": float(np.median(pm["ns"])) if pm["ns"] else None,
+            "opencv_errors": pm["errors"],
         }
+        if m in c_loop:  # weighted over targets
+            tot = sum(n for _, n in c_loop[m])
+            out["summary"][m]["c_loop_ns_per_estimate"] = sum(ns * n for ns, n in c_loop[m]) / max(tot, 1)
     if pair["olae"]:
         o, g = np.array(pair["olae"]), np.array(pair["gn"])
         out["gn_vs_olae"] = {"cases": int(o.size), "gn_better_fraction": float(np.mean(g < o)),
@@ -997,12 +1018,13 @@ def noise_tables(nz: dict, cfg_head_range: float, cfg_head_sigma: float, md: boo
     for m, s in nz["summary"].items():
         rows.append([m, s["estimates"], s["failures"], s["not_applicable"], _fmt(s["median_rot_deg"]),
                      _fmt(s["median_pos"]), _fmt(s["median_speed"]), _fmt(s["mean_speed"]),
-                     _fmt(s["median_ns_per_estimate"] / 1000 if s["median_ns_per_estimate"] else None, ".1f")])
+                     _fmt(s["median_ns_per_estimate"] / 1000 if s["median_ns_per_estimate"] else None, ".1f"),
+                     _fmt(s["c_loop_ns_per_estimate"] / 1000, ".2f") if s.get("c_loop_ns_per_estimate") else ""])
     parts.append(("**" if md else "") + f"Noise study on camera {nz['camera']}: all cells "
                  f"(sigma {nz['sigmas_px']} px, range {nz['ranges_m']} m, {', '.join(nz['targets'])}, "
                  f"{nz['attitudes']} attitudes)" + ("**" if md else "") + "\n")
     parts.append(tab(["method", "estimates", "fail", "n/a", "med rot deg", "med pos/range", "med SPEED",
-                      "mean SPEED", "us/estimate"], rows))
+                      "mean SPEED", "us/call (Python)", "us/estimate (C loop)"], rows))
     # headline: vs noise at a fixed range, vs range at a fixed sigma
     rng_h = cfg_head_range if cfg_head_range in nz["ranges_m"] else nz["ranges_m"][len(nz["ranges_m"]) // 2]
     sg_h = cfg_head_sigma if cfg_head_sigma in nz["sigmas_px"] else nz["sigmas_px"][len(nz["sigmas_px"]) // 2]
@@ -1021,6 +1043,15 @@ def noise_tables(nz: dict, cfg_head_range: float, cfg_head_sigma: float, md: boo
             heads = ["method"] + [str(k[1] if "sigma (px)" in label else k[0]) for k in keys]
             parts.append("\n" + ("**" + label + "**\n" if md else label + "\n"))
             parts.append(tab(heads, rows))
+    notes = []
+    for m, s in nz["summary"].items():
+        for msg, cnt in s.get("opencv_errors", {}).items():
+            notes.append(f"{m}: {cnt} estimates refused by OpenCV: {msg}")
+    notes.append("us/call (Python): median wall time of one call from Python, per case (cache-cold: the calls "
+                 "alternate between methods). us/estimate (C loop): op_estimate_pose over all the study's frames "
+                 "in a C loop. 'P3P + 4th point' is NumPy glue around the C P3P (pipeline.bench.p3p_only), so "
+                 "its time is not comparable.")
+    parts.append("\n" + "\n".join(("- " if md else "") + n for n in notes))
     g = nz.get("gn_vs_olae")
     if g:
         parts.append(f"\nGauss-Newton vs P3P + OLAE (ch. V.H): GN has the lower SPEED score in "
@@ -1389,7 +1420,7 @@ def run(args) -> int:
     staging = _Staging(args.out) if args.out else None
     try:
         cfg = Config.make(args.quick, args.trials, args.seed, args.camera, not args.no_progress)
-        weights = {"accuracy": 14, "time": 38, "noise": 10 * len(cfg.noise_targets), "pose": 6}
+        weights = {"accuracy": 25, "time": 40, "noise": 10 * len(cfg.noise_targets), "pose": 6}
         prog = Progress(sum(weights[p] for p in parts), cfg.progress)
         t_start = time.perf_counter()
         report = {"command": "orthopose bench " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["bench"]
