@@ -26,6 +26,15 @@
    placed along its measured bearing at the depth nearest the P3P prediction,
    ``p'_i = (X_i . b_i) b_i``, and OLAE fits ``(R, t)`` to all of them, solved
    relative to the P3P rotation (so the CRP 180-degree singularity never arises).
+   Then the translation is refitted for OLAE's rotation: the ``t`` minimising the
+   object-space error ``sum |(I - b_i b_i^T)(R P_i + t)|^2`` (closed form, 3x3).
+   OLAE ties ``t`` to the centroid of the P3P-placed points (ch. V.H, Fig. 21);
+   the refit gives the bearings' own best ``t``.  This hand-off runs twice
+   (``OLAE_PASSES``): the second pass places the points from the refined pose.
+   Over 2000 noisy demo frames (3U, 0.1 px) one pass gives median errors of
+   2.51 deg / 6.06e-3 of range, two passes 2.42 deg / 5.98e-3, AP3P 2.54 deg /
+   6.49e-3, Gauss-Newton 1.82 deg / 4.98e-3; OLAE's own ``t`` (no refit) is
+   about 10 % worse than AP3P's.
 6. **Gauss-Newton** (``gauss_newton=True``): the ch. V.H optimal estimate,
    least squares on the tangent-plane bearing error ``(b_i x X_i) / (b_i . X_i)``
    (tangent of the angular error) over every seen emitter, at most 10 steps,
@@ -51,12 +60,15 @@ import numpy as np
 
 from .olae import olae
 
-#: limits of the C pose stage (OP_POSE_MAX_POINTS, OP_POSE_MAX_TRIPLES, OP_POSE_TRIPLE_TRIES, OP_POSE_GN_MAX_ITER)
+#: constants of the C pose stage (OP_POSE_MAX_POINTS, _MAX_TRIPLES, _TRIPLE_TRIES, _GN_MAX_ITER, _OLAE_PASSES)
 MAX_POINTS = 16
 MAX_TRIPLES = 64
 TRIPLE_TRIES = 3
 GN_MAX_ITER = 10
+OLAE_PASSES = 2
 _MIN_NORM = 1e-12
+_GN_COST_SLACK = 1e-9  # a step is kept unless it raises the cost by more than rounding
+_GN_STEP2_TOL = 1e-24  # converged: squared step (rad^2 + m^2 / (1 + |t|^2))
 
 
 @dataclass
@@ -278,12 +290,15 @@ def _pose_one_np(P, triples, f, vis, gauss_newton):
     R0, t0 = best
     # OLAE inputs: each seen emitter along its bearing at the depth nearest the P3P prediction
     idx = np.flatnonzero(seen)
-    X = P[idx] @ R0.T + t0
-    r = np.sum(X * b[idx], axis=-1)
-    pc = r[:, None] * b[idx]
-    R, t = olae(P[idx], pc, prior=R0, backend="numpy")
-    if not np.all(np.isfinite(R)):
-        return None
+    R, t = R0, t0
+    for _ in range(OLAE_PASSES):
+        X = P[idx] @ R.T + t
+        r = np.sum(X * b[idx], axis=-1)
+        pc = r[:, None] * b[idx]
+        R, t = olae(P[idx], pc, prior=R, backend="numpy")
+        if not np.all(np.isfinite(R)):
+            return None
+        t = _refit_translation_np(P[idx], b[idx], R, t)
     if gauss_newton:
         R, t = _gauss_newton_np(P[idx], b[idx], R, t)
     X = P[idx] @ R.T + t
@@ -297,6 +312,38 @@ def _pose_one_np(P, triples, f, vis, gauss_newton):
 
 
 _pose_one_np.last_ncand = 0
+
+
+def _refit_translation_np(P, b, R, t):
+    """t minimising sum |(I - b b^T)(R P_i + t)|^2 (object-space error) for fixed R; t kept if singular.
+
+    Solved in a frame whose third axis is the mean bearing, where ``1 - z^2`` is
+    formed as ``x^2 + y^2`` (no cancellation for a small, far target).
+    """
+    m = b.sum(axis=0)
+    if not np.linalg.norm(m) > 0:
+        return t
+    e3 = m / np.linalg.norm(m)
+    a = np.abs(e3)
+    k = 0 if (a[0] <= a[1] and a[0] <= a[2]) else (1 if a[1] <= a[2] else 2)
+    e1 = np.eye(3)[k] - e3[k] * e3
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(e3, e1)
+    E = np.stack([e1, e2, e3])  # rows
+    bp = b @ E.T
+    Yp = (P @ R.T) @ E.T
+    x, y, z = bp.T
+    s2 = x * x + y * y
+    A = np.array([[np.sum(1 - x * x), -np.sum(x * y), -np.sum(x * z)],
+                  [-np.sum(x * y), np.sum(1 - y * y), -np.sum(y * z)],
+                  [-np.sum(x * z), -np.sum(y * z), np.sum(s2)]])
+    bY = np.sum(bp * Yp, axis=1)
+    rhs = -np.array([np.sum(Yp[:, 0] - x * bY), np.sum(Yp[:, 1] - y * bY),
+                     np.sum(Yp[:, 2] * s2 - z * (x * Yp[:, 0] + y * Yp[:, 1]))])
+    if not np.linalg.det(A) > 1e-15 * np.trace(A) ** 3:
+        return t
+    tn = E.T @ np.linalg.solve(A, rhs)
+    return tn if np.all(np.isfinite(tn)) else t
 
 
 def _chord2(b, X):
@@ -353,9 +400,9 @@ def _gauss_newton_np(P, b, R, t):
         Rn = _expm_so3(dx[:3]) @ R
         tn = t + dx[3:]
         newcost = _gn_cost(P, b, Rn, tn)
-        if not newcost <= cost:
+        if not newcost <= cost * (1 + _GN_COST_SLACK):
             break
         R, t, cost = Rn, tn, newcost
-        if float(dx[:3] @ dx[:3]) + float(dx[3:] @ dx[3:]) / (1 + float(t @ t)) < 1e-28:
+        if float(dx[:3] @ dx[:3]) + float(dx[3:] @ dx[3:]) / (1 + float(t @ t)) < _GN_STEP2_TOL:
             break
     return R, t

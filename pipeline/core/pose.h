@@ -1,0 +1,74 @@
+/*
+ * Pose stage: labelled bearings of a known target -> (R, t), X_cam = R X_body + t.
+ *
+ *  1. an emitter counts as seen when visible[i] is set (or visible is NULL) and
+ *     its bearing row has no NaN; a seen row that is infinite or of norm
+ *     < 1e-12 makes the whole frame fail (corrupt input is never dropped
+ *     silently); seen bearings are normalised; fewer than 4 seen: fail;
+ *  2. the right-angle triple (i, j, k) with all three seen and the largest
+ *     |(b_j - b_i) x (b_k - b_i)| (twice the area of the bearing triangle on
+ *     the unit sphere: wide, non-degenerate view of the corner) is tried
+ *     first, then the next best, up to OP_POSE_TRIPLE_TRIES triples, until
+ *     P3P gives a candidate;
+ *  3. tailored P3P (op_p3p_kneip_square when a == b, op_p3p_kneip_orthogonal
+ *     otherwise, on the geometry precomputed per triple), candidates mapped to
+ *     the body frame with the triple's canonical->body transform;
+ *  4. the candidate with the smallest sum over the other seen emitters of
+ *     |b_i - unit(R P_i + t)|^2 (squared chord of the angular error) is kept;
+ *  5. OLAE inputs as thesis ch. V.A, for every seen emitter: p'_i = (X_i . b_i) b_i
+ *     with X_i the P3P prediction; OLAE relative to the P3P rotation (no CRP
+ *     singularity); unit weights;
+ *     then t refitted for that R: argmin sum |(I - b b^T)(R P_i + t)|^2 (closed form);
+ *     OP_POSE_OLAE_PASSES such passes, each placing the points from the last pose;
+ *  6. optional (OP_POSE_GAUSS_NEWTON): Gauss-Newton on the tangent-plane bearing
+ *     error r_i = (b_i x X_i) / (b_i . X_i) over every seen emitter (ch. V.H's
+ *     optimal estimate), at most OP_POSE_GN_MAX_ITER steps, a step kept only
+ *     if it lowers the cost;
+ *  7. residuals: angle between b_i and R P_i + t per seen emitter, and their RMS.
+ *
+ * Failure: R, t, residuals NaN, triple -1, return 0.  No allocation, no globals.
+ */
+#ifndef OP_POSE_H
+#define OP_POSE_H
+
+#include "p3p.h"
+
+#define OP_POSE_MAX_POINTS 16
+/* triples beyond this many are ignored (a box of 8 vertex emitters has 48) */
+#define OP_POSE_MAX_TRIPLES 64
+#define OP_POSE_TRIPLE_TRIES 3
+#define OP_POSE_GN_MAX_ITER 10
+/* OLAE hand-off passes (step 5): the first from the P3P pose, each further one from the last refined pose */
+#define OP_POSE_OLAE_PASSES 2
+
+/* flags of op_estimate_pose */
+#define OP_POSE_GAUSS_NEWTON 1
+
+typedef struct {
+    int i, j, k;            /* emitter indices; right angle at j */
+    int square;             /* a == b: the square solver */
+    double a, b;            /* |P_j - P_i|, |P_k - P_j| */
+    double R_bc[9];         /* canonical -> body: X_body = R_bc X_canon + t_bc */
+    double t_bc[3];
+    op_orthogonal_geometry geo;
+} op_pose_triple;
+
+typedef struct {
+    int n;                              /* emitters */
+    int ntriples;
+    double P[3 * OP_POSE_MAX_POINTS];   /* body positions */
+    op_pose_triple tr[OP_POSE_MAX_TRIPLES];
+} op_pose_target;
+
+/* P (3n), n in 4..OP_POSE_MAX_POINTS; ijk (3 ntr) ints, a, b (ntr), R_bc (9 ntr), t_bc (3 ntr).
+ * Triples beyond OP_POSE_MAX_TRIPLES are dropped.  Returns 1, or 0 if unusable. */
+int op_pose_target_init(op_pose_target *tg, const double *P, int n, const int *ijk, const double *a,
+                        const double *b, const double *R_bc, const double *t_bc, int ntr);
+
+/* bearings f (3n), visible (n, nonzero = seen) or NULL; outputs R (9), t (3), triple (3),
+ * n_candidates, residual_rad (RMS), residuals_rad (n, NaN where not seen).  Returns ok. */
+int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned char *visible, int flags,
+                     double R[9], double t[3], int triple[3], int *n_candidates, double *residual_rad,
+                     double *residuals_rad);
+
+#endif
