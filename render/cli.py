@@ -150,7 +150,7 @@ def run(args) -> int:
     camera = _scaled_camera(load_camera(args.camera), args.size)
     R, t = make_trajectory(args.trajectory, args.frames, camera, seed=args.seed, fps=args.fps,
                            range_start=args.range_start, range_end=args.range_end, range_=args.range,
-                           rate_deg=args.rate_deg)
+                           rate_deg=args.rate_deg, target=target)
     in_view = check_trajectory(R, t, camera, target.box, target.positions)
     if not np.all(in_view):
         print(f"orthopose render: warning: the target is out of view in {int(np.sum(~in_view))} of "

@@ -54,9 +54,22 @@ def _unit(v):
     return v / np.linalg.norm(v)
 
 
+def _n_visible(camera, target, R, t) -> int:
+    from .emitters import emitter_states
+
+    return int(emitter_states(camera, target, R, t)["visible"].sum())
+
+
 def make_trajectory(kind: str, n: int, camera: Camera, seed: int = 0, fps: float = 10.0,
                     range_start: float = 15.0, range_end: float = 1.0, range_: float = 5.0,
-                    rate_deg: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+                    rate_deg: float = 10.0, target=None) -> tuple[np.ndarray, np.ndarray]:
+    """Poses of ``n`` frames (see the module docstring).
+
+    With ``target`` given, the starting attitude is the one (of 64 seeded
+    candidates) that shows the most emitters in the first frame, and random
+    poses are redrawn (up to 30 times) until at least 3 emitters are visible,
+    so every trajectory starts out usable whatever the emitters' cones.
+    """
     if kind not in TRAJECTORIES:
         raise UserError(f"unknown trajectory {kind!r}; known: {', '.join(TRAJECTORIES)}")
     if n < 1:
@@ -66,6 +79,19 @@ def make_trajectory(kind: str, n: int, camera: Camera, seed: int = 0, fps: float
     time = k / fps
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x7A11]))
     R0 = random_rotation(rng)
+    t0 = {"approach": None, "flyaround": np.array([0.0, 0.0, range_]), "tumble": np.array([0.0, 0.0, range_])}
+    if target is not None and kind != "random":
+        cand = np.random.default_rng(np.random.SeedSequence([int(seed), 0x7A13]))
+        t_first = t0[kind]
+        if t_first is None:
+            b = camera.bearings(np.array([[camera.cx + 0.08 * camera.width, camera.cy - 0.05 * camera.height]]))[0]
+            t_first = b * range_start
+        best = -1
+        for _ in range(64):
+            Rc = random_rotation(cand)
+            nv = _n_visible(camera, target, Rc, t_first)
+            if nv > best:
+                best, R0 = nv, Rc
     if kind == "approach":
         rng_ = range_start + (range_end - range_start) * s
         # line of sight a little off the optical axis, slowly drifting
@@ -89,13 +115,27 @@ def make_trajectory(kind: str, n: int, camera: Camera, seed: int = 0, fps: float
         R = np.empty((n, 3, 3))
         t = np.empty((n, 3))
         lo, hi = sorted((range_end, range_start))
+        radius = 0.0
+        if target is not None:
+            radius = float(np.max(np.linalg.norm(target.positions, axis=1)))
+            if target.box is not None:
+                radius = max(radius, float(np.linalg.norm(target.box)) / 2)
         for i in range(n):
             r = np.random.default_rng(np.random.SeedSequence([int(seed), 0x7A12, i]))
-            R[i] = random_rotation(r)
-            uv = np.array([camera.cx + r.uniform(-0.3, 0.3) * camera.width,
-                           camera.cy + r.uniform(-0.3, 0.3) * camera.height])
+            z = r.uniform(lo, hi)
+            # centre anywhere in the inner 60 % of the image, the whole target staying inside it
+            rad_px = camera.fx * radius / max(z, 1e-6)
+            du = max(0.0, min(0.3 * camera.width, camera.width / 2 - rad_px - 2))
+            dv = max(0.0, min(0.3 * camera.height, camera.height / 2 - rad_px - 2))
+            uv = np.array([camera.cx + r.uniform(-1, 1) * du, camera.cy + r.uniform(-1, 1) * dv])
             b = camera.bearings(uv[None])[0]
-            t[i] = b / b[2] * r.uniform(lo, hi)
+            t[i] = b / b[2] * z
+            R[i] = random_rotation(r)
+            if target is not None and t[i][2] > 0:
+                for _ in range(30):
+                    if _n_visible(camera, target, R[i], t[i]) >= min(3, len(target)):
+                        break
+                    R[i] = random_rotation(r)
     return R, t
 
 
