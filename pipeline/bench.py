@@ -1244,8 +1244,11 @@ def _plots(report: dict, folder: str) -> list[str]:
         for ax, u in zip(axes, ("1", "3")):
             for name, counts in acc["hist"].get(u, {}).items():
                 ax.stairs(counts, bins, label=name)
+            th = THESIS_ACCURACY[int(u)]["kneip"]
+            ax.axvline(math.log10(th["median"]), color="k", ls="--", lw=0.8, label="thesis Kneip median")
+            ax.axvline(math.log10(th["max"]), color="k", ls=":", lw=0.8, label="thesis Kneip max")
             ax.set_yscale("log")
-            ax.set_xlabel("log10 worst-corner error")
+            ax.set_xlabel("log10 worst-corner error (exact zeros in the first bin)")
             ax.set_ylabel("trials")
             ax.set_title(f"P3P accuracy, u = {u}")
             ax.legend(fontsize=8)
@@ -1342,7 +1345,7 @@ def render_text(report: dict, md: bool = False) -> str:
 # --------------------------------------------------------------------------- command line
 
 def _parse_only(only: str | None) -> list[str]:
-    if not only:
+    if only is None:
         return list(PARTS)
     want = [p.strip() for p in only.split(",") if p.strip()]
     bad = [p for p in want if p not in PARTS]
