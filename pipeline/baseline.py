@@ -82,17 +82,22 @@ def square_faces(target, tol: float = 1e-9) -> list[SquareFace]:
     return out
 
 
+def _cross2(u, v):
+    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+
+_TRIS4 = np.array(list(itertools.combinations(range(4), 3)))
+
+
 def _pick4(x: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """The 4 of the points ``x[idx]`` whose smallest corner triangle is largest."""
     if len(idx) <= 4:
         return idx
-    best, best_sc = None, -1.0
-    for comb in itertools.combinations(range(len(idx)), 4):
-        p = x[idx[list(comb)]]
-        sc = min(abs(np.cross(p[b] - p[a], p[c] - p[a])) for a, b, c in itertools.combinations(range(4), 3))
-        if sc > best_sc:
-            best, best_sc = comb, sc
-    return idx[list(best)]
+    combs = np.array(list(itertools.combinations(range(len(idx)), 4)))
+    p = x[idx[combs]]  # (C, 4, 2)
+    a, b, c = p[:, _TRIS4[:, 0]], p[:, _TRIS4[:, 1]], p[:, _TRIS4[:, 2]]
+    sc = np.abs(_cross2(b - a, c - a)).min(axis=1)
+    return idx[combs[int(np.argmax(sc))]]
 
 
 def _rodrigues(rvec):
@@ -121,7 +126,7 @@ def _solve_one(cv2, P, b, seen, method, faces):
 
         def area(f):
             p = x[list(f.indices)]
-            return abs(np.cross(p[2] - p[0], p[3] - p[1]))
+            return abs(_cross2(p[2] - p[0], p[3] - p[1]))
 
         f = max(cand, key=area)
         flag = cv2.SOLVEPNP_IPPE_SQUARE
