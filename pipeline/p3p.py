@@ -39,11 +39,13 @@ What differs from the original paper's code (all documented in the README):
   so ``theta < 0`` needs no special case (ch. IV.A);
 * ``sin(alpha)``, ``cos(alpha)`` come from the numerator and denominator of
   ``cot(alpha)`` with one square root (no ``sqrt(1 - c^2)``);
-* roots are polished: two guarded Newton steps on the quartic, then
-  Gauss-Newton steps on the three depths (as Lambda Twist does); a candidate
-  whose depths do not satisfy the three distance equations to ``1e-4``
-  relative before polishing (a complex root), or with a non-positive depth,
-  is dropped.
+* complex root pairs of the quartic are skipped; real roots are polished: a
+  guarded Newton step on the quartic, then two Gauss-Newton steps on the
+  three depths (as Lambda Twist does), with the distance residual written
+  ``(l_i - l_j)^2 + l_i l_j |f_i - f_j|^2 - d_ij^2`` (no cancellation of
+  range-sized squares); a candidate whose depths then miss the three distance
+  equations by more than ``1e-4`` relative, or with a depth ``<= 0``, is
+  dropped.
 
 Bad input gives ``n = 0``: non-finite values, bearings that are not unit
 (``| |f|^2 - 1 | > 1e-6``; bearings are *not* renormalised), bearings whose
@@ -63,10 +65,17 @@ UNIT_TOL = 1e-6
 DET_TOL = 1e-12
 #: points with |(P2-P1) x (P3-P1)| <= COLLINEAR_TOL * max(|P2-P1|, |P3-P1|)^2 are collinear
 COLLINEAR_TOL = 1e-10
-#: a candidate whose relative distance residual exceeds this before polishing is not a root
+#: a candidate whose relative distance residual exceeds this after polishing is dropped
 ACCEPT_TOL = 1e-4
 #: roots with |cos(theta)| > 1 + COS_TOL are dropped, the others clamped
 COS_TOL = 1e-6
+
+#: polishing: guarded Newton steps on the quartic, Newton steps on the resolvent cubic,
+#: Gauss-Newton steps on the three depths (the C core uses the same counts)
+QUARTIC_NEWTON = 0
+CBRT_HALLEY = 2
+CUBIC_NEWTON = 1
+GN_ITERATIONS = 2
 
 VARIANTS = ("kneip", "kneip_normalized", "kneip_orthogonal", "kneip_square")
 
@@ -205,20 +214,35 @@ def _tau_frame(f):
     }
 
 
+def _cbrt_pos(x):
+    """Cube root of ``x >= 0`` as the C core computes it: exponent / 3 bit estimate, Halley steps."""
+    x = np.asarray(x, dtype=np.float64)
+    pos = x > 0.0
+    xs = np.where(pos, x, 1.0)
+    y = (xs.view(np.uint64) // np.uint64(3) + np.uint64(0x2A9F7893782DA1CE)).view(np.float64)
+    for _ in range(CBRT_HALLEY):
+        y3 = y * y * y
+        y = y * ((y3 + 2.0 * xs) / (2.0 * y3 + xs))
+    return np.where(pos, y, np.where(x == 0.0, 0.0, x))
+
+
 def _cubic_largest_root(B, C, D):
-    """Largest real root of ``m^3 + B m^2 + C m + D`` (closed form + 2 Newton steps)."""
-    P = C - B * B / 3.0
-    Q = (2.0 * B * B / 27.0 - C / 3.0) * B + D
-    disc = 0.25 * Q * Q + P * P * P / 27.0
-    # one real root (disc > 0): stable Cardano
-    A = -np.copysign(np.cbrt(0.5 * np.abs(Q) + np.sqrt(np.maximum(disc, 0.0))), Q)
-    z1 = np.where(A != 0.0, A - P / (3.0 * np.where(A != 0.0, A, 1.0)), 0.0)
+    """Largest real root of ``m^3 + B m^2 + C m + D`` (closed form + CUBIC_NEWTON Newton steps)."""
+    third, ninth = 1.0 / 3.0, 1.0 / 9.0
+    Bt = B * third
+    P = C - B * Bt
+    Q = (2.0 * ninth * B * Bt - C * third) * B + D
+    Pt = P * third
+    disc = 0.25 * Q * Q + Pt * Pt * Pt
+    # one real root (disc > 0): stable Cardano, A - P / (3A)
+    A = -np.copysign(_cbrt_pos(0.5 * np.abs(Q) + np.sqrt(np.maximum(disc, 0.0))), Q)
+    z1 = np.where(A != 0.0, A - Pt / np.where(A != 0.0, A, 1.0), 0.0)
     # three real roots (disc <= 0): trigonometric form, largest one
-    rr = np.sqrt(np.maximum(-P / 3.0, 0.0))
+    rr = np.sqrt(np.maximum(-Pt, 0.0))
     cosarg = np.where(rr > 0.0, -0.5 * Q / np.where(rr > 0.0, rr * rr * rr, 1.0), 1.0)
-    z3 = 2.0 * rr * np.cos(np.arccos(np.clip(cosarg, -1.0, 1.0)) / 3.0)
-    m = np.where(disc > 0.0, z1, z3) - B / 3.0
-    for _ in range(2):
+    z3 = 2.0 * rr * np.cos(np.arccos(np.clip(cosarg, -1.0, 1.0)) * third)
+    m = np.where(disc > 0.0, z1, z3) - Bt
+    for _ in range(CUBIC_NEWTON):
         fm = ((m + B) * m + C) * m + D
         dm = (3.0 * m + 2.0 * B) * m + C
         step = np.where(dm != 0.0, fm / np.where(dm != 0.0, dm, 1.0), 0.0)
@@ -227,13 +251,12 @@ def _cubic_largest_root(B, C, D):
 
 
 def _quadratic_real_parts(beta, gamma):
-    """Real parts of the roots of ``y^2 + beta y + gamma`` (stable formula), and whether real."""
+    """Roots of ``y^2 + beta y + gamma`` (real parts), and whether they are real."""
+    # no division: the roots are cosines, needed to an absolute (not relative) accuracy
     disc = 0.25 * beta * beta - gamma
     sq = np.sqrt(np.maximum(disc, 0.0))
-    r1 = -0.5 * beta - np.copysign(sq, beta)
-    r2 = np.where(r1 != 0.0, gamma / np.where(r1 != 0.0, r1, 1.0), 0.0)
     real = disc >= 0.0
-    return np.where(real, r1, -0.5 * beta), np.where(real, r2, -0.5 * beta), real
+    return -0.5 * beta - sq, -0.5 * beta + sq, real
 
 
 def _quartic_roots(a4, a3, a2, a1, a0):
@@ -262,7 +285,7 @@ def _quartic_roots(a4, a3, a2, a1, a0):
     real = np.stack([real12, real12, real34, real34], axis=1)
     # guarded Newton on the monic quartic
     Ac, Bc, Cc, Dc = (c[:, None] for c in (A, B, C, D))
-    for _ in range(2):
+    for _ in range(QUARTIC_NEWTON):
         x = roots
         fx = (((x + Ac) * x + Bc) * x + Cc) * x + Dc
         dfx = ((4.0 * x + 3.0 * Ac) * x + 2.0 * Bc) * x + Cc
@@ -326,7 +349,7 @@ def _depths(fr, roots, real, p1, p2, d12):
     return np.stack([l1, l2, l3], axis=-1), ok
 
 
-def _polish_depths(lam, ok, fr, d2, iterations=2):
+def _polish_depths(lam, ok, fr, d2, iterations=None):
     """Gauss-Newton on ``|l_i f_i - l_j f_j|^2 = d_ij^2``; drop non-roots and non-positive depths.
 
     ``d2 (N,3)`` squared distances (12, 23, 13).  The residual is evaluated as
@@ -337,26 +360,33 @@ def _polish_depths(lam, ok, fr, d2, iterations=2):
     g12, g23, g13 = (fr[k][:, None] for k in ("g12", "g23", "g13"))
     c12, c23, c13 = 1.0 - 0.5 * g12, 1.0 - 0.5 * g23, 1.0 - 0.5 * g13
     D12, D23, D13 = d2[:, 0:1], d2[:, 1:2], d2[:, 2:3]
-    for it in range(iterations):
+    if iterations is None:
+        iterations = GN_ITERATIONS
+    def half_residuals(lam):
         l1, l2, l3 = lam[..., 0], lam[..., 1], lam[..., 2]
-        h12 = 0.5 * ((l1 - l2) ** 2 + l1 * l2 * g12 - D12)
-        h23 = 0.5 * ((l2 - l3) ** 2 + l2 * l3 * g23 - D23)
-        h13 = 0.5 * ((l1 - l3) ** 2 + l1 * l3 * g13 - D13)
-        if it == 0:
-            res = np.maximum(np.maximum(np.abs(h12) / D12, np.abs(h23) / D23), np.abs(h13) / D13)
-            ok = ok & (2.0 * res <= ACCEPT_TOL) & (l1 > 0) & (l2 > 0) & (l3 > 0)
-        # half Jacobian J = [[ja, jb, 0], [0, jc, jd], [je, 0, jf]], closed-form inverse
-        ja, jb = l1 - c12 * l2, l2 - c12 * l1
-        jc, jd = l2 - c23 * l3, l3 - c23 * l2
-        je, jf = l1 - c13 * l3, l3 - c13 * l1
-        det = ja * jc * jf + jb * jd * je
-        good = ok & (det != 0.0)
-        inv = np.where(good, 1.0 / np.where(good, det, 1.0), 0.0)
-        d1 = (jc * jf * h12 - jb * jf * h23 + jb * jd * h13) * inv
-        d2_ = (jd * je * h12 + ja * jf * h23 - ja * jd * h13) * inv
-        d3 = (-jc * je * h12 + jb * je * h23 + ja * jc * h13) * inv
-        lam = lam - np.stack([d1, d2_, d3], axis=-1)
-    ok &= np.all(np.isfinite(lam), axis=-1) & np.all(lam > 0, axis=-1)
+        return (0.5 * ((l1 - l2) ** 2 + l1 * l2 * g12 - D12),
+                0.5 * ((l2 - l3) ** 2 + l2 * l3 * g23 - D23),
+                0.5 * ((l1 - l3) ** 2 + l1 * l3 * g13 - D13))
+
+    # half Jacobian J = [[ja, jb, 0], [0, jc, jd], [je, 0, jf]] at the start, inverted
+    # in closed form once and reused by every step (chord method)
+    l1, l2, l3 = lam[..., 0], lam[..., 1], lam[..., 2]
+    ja, jb = l1 - c12 * l2, l2 - c12 * l1
+    jc, jd = l2 - c23 * l3, l3 - c23 * l2
+    je, jf = l1 - c13 * l3, l3 - c13 * l1
+    det = ja * jc * jf + jb * jd * je
+    inv = np.where(det != 0.0, 1.0 / np.where(det != 0.0, det, 1.0), 0.0)
+    Ji = np.stack([jc * jf, -jb * jf, jb * jd,
+                   jd * je, ja * jf, -ja * jd,
+                   -jc * je, jb * je, ja * jc], axis=-1).reshape(lam.shape + (3,)) * inv[..., None, None]
+    for _ in range(iterations):
+        h = np.stack(half_residuals(lam), axis=-1)
+        lam = lam - np.einsum("...ij,...j->...i", Ji, h)
+    # accept: the three distance equations hold to ACCEPT_TOL (relative), depths > 0
+    h12, h23, h13 = half_residuals(lam)
+    half_tol = 0.5 * ACCEPT_TOL
+    ok = ok & (np.abs(h12) <= half_tol * D12) & (np.abs(h23) <= half_tol * D23) & (np.abs(h13) <= half_tol * D13)
+    ok &= np.all(lam > 0, axis=-1)
     return lam, ok
 
 

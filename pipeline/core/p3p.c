@@ -9,15 +9,16 @@
  *  2. quartic in cos(theta), Table 4, *homogenised*: every coefficient times
  *     z^2 (phi1 = x/z, phi2 = y/z), so nothing is divided by z.
  *  3. roots: Ferrari through the resolvent cubic (largest root, closed form +
- *     Newton), stable quadratics, then two guarded Newton steps on the quartic.
+ *     Newton), stable quadratics; complex pairs skipped; a guarded Newton step
+ *     on the quartic.
  *  4. per real root c = cos(theta) in [-1, 1]: cot(alpha) = num / den,
  *     sin(alpha) = |den| / h, cos(alpha) = sgn(den) num / h, h = |(num, den)|;
  *     depths l1 = |CP1| = d12 (b sin + cos)(alpha) (sine rule),
  *     l2 = |CP2| = d12 sin(alpha) / sin(beta), l3 = |CP3| in the target frame
  *     (needs sin(theta)^2 only: the sign of theta never matters).
  *  5. Gauss-Newton on |l_i f_i - l_j f_j|^2 = d_ij^2 in the cancellation-free
- *     form (l_i - l_j)^2 + l_i l_j |f_i - f_j|^2; a candidate whose relative
- *     residual exceeds 1e-4 before polishing, or with a depth <= 0, is dropped.
+ *     form (l_i - l_j)^2 + l_i l_j |f_i - f_j|^2 (two steps); a candidate whose
+ *     relative residual then exceeds 1e-4, or with a depth <= 0, is dropped.
  *  6. pose from the camera-frame points X_i = l_i f_i: the target-frame axes
  *     in the camera are ex = (X2 - X1) / d12, ey = (X3 - X1 - p1 ex) / p2,
  *     ez = ex x ey; R = [ex ey ez] N, t = X1 - R P1.
@@ -25,12 +26,18 @@
 #include "p3p.h"
 
 #include <math.h>
+#include <stdint.h>
+#include <string.h>
 
 #define OP_UNIT_TOL 1e-6
 #define OP_DET_TOL 1e-12
 #define OP_COLLINEAR_TOL 1e-10
 #define OP_ACCEPT_TOL 1e-4
 #define OP_COS_TOL 1e-6
+/* polishing (the NumPy reference uses the same counts) */
+#define OP_QUARTIC_NEWTON 0
+#define OP_CUBIC_NEWTON 1
+#define OP_GN_ITERATIONS 2
 
 /* camera-side quantities of one problem */
 typedef struct {
@@ -82,26 +89,47 @@ static int op_tau_frame(const double f[9], op_tau *T)
     return 1;
 }
 
-/* Largest real root of m^3 + B m^2 + C m + D: closed form, then 2 Newton steps. */
+/* Cube root of x >= 0: an exponent / 3 bit estimate (a few % off), then two
+ * Halley steps (relative error ~1e-12; the resolvent root is Newton-polished
+ * after).  About half the time of libm's cbrt. */
+static double op_cbrt_pos(double x)
+{
+    uint64_t i;
+    double y, y3;
+    if (!(x > 0.0)) return x > 0.0 || x == 0.0 ? 0.0 : x; /* 0 -> 0, NaN stays NaN */
+    memcpy(&i, &x, sizeof i);
+    i = i / 3u + UINT64_C(0x2A9F7893782DA1CE);
+    memcpy(&y, &i, sizeof y);
+    y3 = y * y * y;
+    y *= (y3 + 2.0 * x) / (2.0 * y3 + x);
+    y3 = y * y * y;
+    y *= (y3 + 2.0 * x) / (2.0 * y3 + x);
+    return y;
+}
+
+/* Largest real root of m^3 + B m^2 + C m + D: closed form, then Newton. */
 static double op_cubic_largest_root(double B, double C, double D)
 {
-    const double P = C - B * B / 3.0;
-    const double Q = (2.0 * B * B / 27.0 - C / 3.0) * B + D;
-    const double disc = 0.25 * Q * Q + P * P * P / 27.0;
+    const double third = 1.0 / 3.0, ninth = 1.0 / 9.0;
+    const double Bt = B * third;
+    const double P = C - B * Bt;
+    const double Q = (2.0 * ninth * B * Bt - C * third) * B + D;
+    const double Pt = P * third;
+    const double disc = 0.25 * Q * Q + Pt * Pt * Pt;
     double m;
     int k;
-    if (disc > 0.0) { /* one real root: stable Cardano */
-        const double A = -copysign(cbrt(0.5 * fabs(Q) + sqrt(disc)), Q);
-        m = (A != 0.0) ? A - P / (3.0 * A) : 0.0;
+    if (disc > 0.0) { /* one real root: stable Cardano, A - P / (3A) */
+        const double A = -copysign(op_cbrt_pos(0.5 * fabs(Q) + sqrt(disc)), Q);
+        m = (A != 0.0) ? A - Pt / A : 0.0;
     } else { /* three real roots: the largest, trigonometric form */
-        const double rr = sqrt(P < 0.0 ? -P / 3.0 : 0.0);
+        const double rr = sqrt(Pt < 0.0 ? -Pt : 0.0);
         double ca = (rr > 0.0) ? -0.5 * Q / (rr * rr * rr) : 1.0;
         if (ca > 1.0) ca = 1.0;
         if (ca < -1.0) ca = -1.0;
-        m = 2.0 * rr * cos(acos(ca) / 3.0);
+        m = 2.0 * rr * cos(acos(ca) * third);
     }
-    m -= B / 3.0;
-    for (k = 0; k < 2; k++) {
+    m -= Bt;
+    for (k = 0; k < OP_CUBIC_NEWTON; k++) {
         const double fm = ((m + B) * m + C) * m + D;
         const double dm = (3.0 * m + 2.0 * B) * m + C;
         if (dm != 0.0) m -= fm / dm;
@@ -109,14 +137,15 @@ static double op_cubic_largest_root(double B, double C, double D)
     return m;
 }
 
-/* Real parts of the roots of y^2 + beta y + gamma; returns 1 if they are real. */
+/* Roots of y^2 + beta y + gamma; returns 1 if they are real.  No division:
+ * the roots are cosines, needed to an absolute, not relative, accuracy. */
 static int op_quadratic(double beta, double gamma, double *r1, double *r2)
 {
     const double disc = 0.25 * beta * beta - gamma;
     if (disc >= 0.0) {
-        const double q = -0.5 * beta - copysign(sqrt(disc), beta);
-        *r1 = q;
-        *r2 = (q != 0.0) ? gamma / q : 0.0;
+        const double sq = sqrt(disc);
+        *r1 = -0.5 * beta - sq;
+        *r2 = -0.5 * beta + sq;
         return 1;
     }
     *r1 = *r2 = -0.5 * beta;
@@ -130,7 +159,7 @@ static double op_quartic_eval(double A, double B, double C, double D, double x)
 
 /* Roots of the monic quartic x^4 + A x^3 + B x^2 + C x + D: the real ones
  * (complex pairs are skipped), in the order of the NumPy reference, polished by
- * two guarded Newton steps.  Returns how many were written to x[]. */
+ * OP_QUARTIC_NEWTON guarded Newton steps.  Returns how many were written to x[]. */
 static int op_quartic_real_roots(double A, double B, double C, double D, double x[4])
 {
     const double A2 = A * A;
@@ -153,7 +182,7 @@ static int op_quartic_real_roots(double A, double B, double C, double D, double 
     if (op_quadratic(s, base - h, &y[n], &y[n + 1])) n += 2;
     for (i = 0; i < n; i++) {
         double xi = y[i] - 0.25 * A;
-        for (k = 0; k < 2; k++) {
+        for (k = 0; k < OP_QUARTIC_NEWTON; k++) {
             const double fx = op_quartic_eval(A, B, C, D, xi);
             const double dfx = ((4.0 * xi + 3.0 * A) * xi + 2.0 * B) * xi + C;
             if (dfx != 0.0) {
@@ -189,39 +218,75 @@ static int op_depths(const op_tau *T, double root, double p1, double p2, double 
     return 1;
 }
 
-/* Step 5: Gauss-Newton on the three distance equations; D = squared
- * distances (12, 23, 13).  0 if the candidate is not a root. */
-static int op_polish_depths(const op_tau *T, const double D[3], int iterations, double l[3])
+/* Step 5: Gauss-Newton (chord: Jacobian of the first step reused) on the three
+ * distance equations (D = squared distances 12, 23, 13) for the k candidates together (independent work the
+ * CPU can overlap), then the acceptance test; accepted depth triples are
+ * compacted to the front of l, in order.  Returns how many. */
+static int op_polish_depths(const op_tau *T, const double D[3], int k, double l[4][3])
 {
     const double c12 = 1.0 - 0.5 * T->g12, c23 = 1.0 - 0.5 * T->g23, c13 = 1.0 - 0.5 * T->g13;
-    int it;
-    for (it = 0; it < iterations; it++) {
-        const double l1 = l[0], l2 = l[1], l3 = l[2];
-        const double h12 = 0.5 * ((l1 - l2) * (l1 - l2) + l1 * l2 * T->g12 - D[0]);
-        const double h23 = 0.5 * ((l2 - l3) * (l2 - l3) + l2 * l3 * T->g23 - D[1]);
-        const double h13 = 0.5 * ((l1 - l3) * (l1 - l3) + l1 * l3 * T->g13 - D[2]);
-        double ja, jb, jc, jd, je, jf, det;
-        if (it == 0) {
-            double res = fabs(h12) / D[0], r2 = fabs(h23) / D[1], r3 = fabs(h13) / D[2];
-            if (r2 > res) res = r2;
-            if (r3 > res) res = r3;
-            if (!(2.0 * res <= OP_ACCEPT_TOL) || !(l1 > 0.0) || !(l2 > 0.0) || !(l3 > 0.0)) return 0;
-        }
-        ja = l1 - c12 * l2;
-        jb = l2 - c12 * l1;
-        jc = l2 - c23 * l3;
-        jd = l3 - c23 * l2;
-        je = l1 - c13 * l3;
-        jf = l3 - c13 * l1;
-        det = ja * jc * jf + jb * jd * je;
-        if (det != 0.0) {
-            const double inv = 1.0 / det;
-            l[0] = l1 - (jc * jf * h12 - jb * jf * h23 + jb * jd * h13) * inv;
-            l[1] = l2 - (jd * je * h12 + ja * jf * h23 - ja * jd * h13) * inv;
-            l[2] = l3 - (-jc * je * h12 + jb * je * h23 + ja * jc * h13) * inv;
+    const double g12 = T->g12, g23 = T->g23, g13 = T->g13;
+    const double t12 = 0.5 * OP_ACCEPT_TOL * D[0], t23 = 0.5 * OP_ACCEPT_TOL * D[1],
+                 t13 = 0.5 * OP_ACCEPT_TOL * D[2];
+    double Ji[4][9];
+    int it, i, n = 0;
+    for (i = 0; i < k; i++) {
+        /* half Jacobian [[ja, jb, 0], [0, jc, jd], [je, 0, jf]] at the start,
+         * inverted in closed form once; every step reuses it (chord method) */
+        const double l1 = l[i][0], l2 = l[i][1], l3 = l[i][2];
+        const double ja = l1 - c12 * l2, jb = l2 - c12 * l1;
+        const double jc = l2 - c23 * l3, jd = l3 - c23 * l2;
+        const double je = l1 - c13 * l3, jf = l3 - c13 * l1;
+        const double det = ja * jc * jf + jb * jd * je;
+        const double inv = (det != 0.0) ? 1.0 / det : 0.0;
+        Ji[i][0] = jc * jf * inv;
+        Ji[i][1] = -jb * jf * inv;
+        Ji[i][2] = jb * jd * inv;
+        Ji[i][3] = jd * je * inv;
+        Ji[i][4] = ja * jf * inv;
+        Ji[i][5] = -ja * jd * inv;
+        Ji[i][6] = -jc * je * inv;
+        Ji[i][7] = jb * je * inv;
+        Ji[i][8] = ja * jc * inv;
+    }
+    for (it = 0; it < OP_GN_ITERATIONS; it++) {
+        for (i = 0; i < k; i++) {
+            const double l1 = l[i][0], l2 = l[i][1], l3 = l[i][2];
+            const double h12 = 0.5 * ((l1 - l2) * (l1 - l2) + l1 * l2 * g12 - D[0]);
+            const double h23 = 0.5 * ((l2 - l3) * (l2 - l3) + l2 * l3 * g23 - D[1]);
+            const double h13 = 0.5 * ((l1 - l3) * (l1 - l3) + l1 * l3 * g13 - D[2]);
+            const double *J = Ji[i];
+            l[i][0] = l1 - (J[0] * h12 + J[1] * h23 + J[2] * h13);
+            l[i][1] = l2 - (J[3] * h12 + J[4] * h23 + J[5] * h13);
+            l[i][2] = l3 - (J[6] * h12 + J[7] * h23 + J[8] * h13);
         }
     }
-    return isfinite(l[0]) && isfinite(l[1]) && isfinite(l[2]) && l[0] > 0.0 && l[1] > 0.0 && l[2] > 0.0;
+    for (i = 0; i < k; i++) {
+        const double l1 = l[i][0], l2 = l[i][1], l3 = l[i][2];
+        const double h12 = 0.5 * ((l1 - l2) * (l1 - l2) + l1 * l2 * g12 - D[0]);
+        const double h23 = 0.5 * ((l2 - l3) * (l2 - l3) + l2 * l3 * g23 - D[1]);
+        const double h13 = 0.5 * ((l1 - l3) * (l1 - l3) + l1 * l3 * g13 - D[2]);
+        /* NaN fails every comparison */
+        if (fabs(h12) <= t12 && fabs(h23) <= t23 && fabs(h13) <= t13 && l1 > 0.0 && l2 > 0.0 && l3 > 0.0) {
+            l[n][0] = l1;
+            l[n][1] = l2;
+            l[n][2] = l3;
+            n++;
+        }
+    }
+    return n;
+}
+
+/* Steps 3-5 from the monic quartic c: the accepted depth triples, in order. */
+static int op_candidates(const op_tau *T, const double c[4], double p1, double p2, double d12,
+                         const double D[3], double l[4][3])
+{
+    double roots[4];
+    const int nr = op_quartic_real_roots(c[0], c[1], c[2], c[3], roots);
+    int i, k = 0;
+    for (i = 0; i < nr; i++)
+        if (op_depths(T, roots[i], p1, p2, d12, l[k])) k++;
+    return op_polish_depths(T, D, k, l);
 }
 
 /* ------------------------------------------------------------------------ */
@@ -320,8 +385,8 @@ static int op_p3p_general(const double f[9], const double P[9], int normalized, 
 {
     op_general_geometry G;
     op_tau T;
-    double c[4], roots[4], p1, p2, d12, D[3];
-    int nr, i, n = 0;
+    double c[4], l[4][3], p1, p2, d12, D[3];
+    int i, n;
     if (!op_general_geometry_init(P, &G) || !op_tau_frame(f, &T)) return 0;
     if (normalized) { /* ch. IV.B: units of d12 */
         const double i2 = G.inv_d12 * G.inv_d12;
@@ -340,16 +405,12 @@ static int op_p3p_general(const double f[9], const double P[9], int normalized, 
         D[2] = G.D[2];
     }
     op_coeffs_general(&T, p1, p2, d12, c);
-    nr = op_quartic_real_roots(c[0], c[1], c[2], c[3], roots);
-    for (i = 0; i < nr; i++) {
-        double l[3];
-        if (!op_depths(&T, roots[i], p1, p2, d12, l)) continue;
-        if (!op_polish_depths(&T, D, 2, l)) continue;
+    n = op_candidates(&T, c, p1, p2, d12, D, l);
+    for (i = 0; i < n; i++) {
         if (normalized)
-            op_pose_general(f, l, &G, P, p1, 1.0, 1.0 / p2, G.d12, R + 9 * n, t + 3 * n);
+            op_pose_general(f, l[i], &G, P, p1, 1.0, 1.0 / p2, G.d12, R + 9 * i, t + 3 * i);
         else
-            op_pose_general(f, l, &G, P, p1, G.inv_d12, G.inv_p2, 1.0, R + 9 * n, t + 3 * n);
-        n++;
+            op_pose_general(f, l[i], &G, P, p1, G.inv_d12, G.inv_p2, 1.0, R + 9 * i, t + 3 * i);
     }
     return n;
 }
@@ -410,29 +471,23 @@ static void op_pose_canonical(const double f[9], const double l[3], double inv_u
 int op_p3p_kneip_orthogonal(const double f[9], const op_orthogonal_geometry *g, double R[36], double t[12])
 {
     op_tau T;
-    double roots[4], D[3];
-    int nr, i, n = 0;
+    double c[4], l[4][3], D[3];
+    int i, n;
     if (!(g->u > 0.0) || !op_tau_frame(f, &T)) return 0;
     {
         /* Table 4 row 3 (p1 = 1, p2 = u), homogenised, divided by a4 = -u^2 */
         const double x = T.x, y = T.y, z = T.z, b = T.b;
         const double xy = x * y, y2 = y * y, yz2 = y2 + z * z, xyb = x - y * b;
-        const double A = g->m2_inv_u * (b * yz2 - xy);
-        const double B = g->minv_u2 * (g->d23sq * (x * x + y2) - x * x - b * b * yz2 + 2.0 * xy * b);
-        const double C = g->m2_inv_u * (xy - y2 * b);
-        const double Dq = g->minv_u2 * xyb * xyb;
-        nr = op_quartic_real_roots(A, B, C, Dq, roots);
+        c[0] = g->m2_inv_u * (b * yz2 - xy);
+        c[1] = g->minv_u2 * (g->d23sq * (x * x + y2) - x * x - b * b * yz2 + 2.0 * xy * b);
+        c[2] = g->m2_inv_u * (xy - y2 * b);
+        c[3] = g->minv_u2 * xyb * xyb;
     }
     D[0] = 1.0;
     D[1] = g->d23sq;
     D[2] = g->d13sq;
-    for (i = 0; i < nr; i++) {
-        double l[3];
-        if (!op_depths(&T, roots[i], 1.0, g->u, 1.0, l)) continue;
-        if (!op_polish_depths(&T, D, 2, l)) continue;
-        op_pose_canonical(f, l, g->inv_u, g->a, R + 9 * n, t + 3 * n);
-        n++;
-    }
+    n = op_candidates(&T, c, 1.0, g->u, 1.0, D, l);
+    for (i = 0; i < n; i++) op_pose_canonical(f, l[i], g->inv_u, g->a, R + 9 * i, t + 3 * i);
     return n;
 }
 
@@ -440,25 +495,19 @@ int op_p3p_kneip_square(const double f[9], double a, double R[36], double t[12])
 {
     const double D[3] = {1.0, 1.0, 2.0};
     op_tau T;
-    double roots[4];
-    int nr, i, n = 0;
+    double c[4], l[4][3];
+    int i, n;
     if (!(a > 0.0) || !isfinite(a) || !op_tau_frame(f, &T)) return 0;
     {
         /* Table 4 row 4 (p1 = p2 = 1), homogenised, divided by a4 = -1 */
         const double x = T.x, y = T.y, z = T.z, b = T.b;
         const double xy = x * y, y2 = y * y, yz2 = y2 + z * z, xyb = x - y * b;
-        const double A = -2.0 * (b * yz2 - xy);
-        const double B = -(y2 - b * b * yz2 + 2.0 * xy * b);
-        const double C = -2.0 * (xy - y2 * b);
-        const double Dq = -xyb * xyb;
-        nr = op_quartic_real_roots(A, B, C, Dq, roots);
+        c[0] = -2.0 * (b * yz2 - xy);
+        c[1] = -(y2 - b * b * yz2 + 2.0 * xy * b);
+        c[2] = -2.0 * (xy - y2 * b);
+        c[3] = -xyb * xyb;
     }
-    for (i = 0; i < nr; i++) {
-        double l[3];
-        if (!op_depths(&T, roots[i], 1.0, 1.0, 1.0, l)) continue;
-        if (!op_polish_depths(&T, D, 2, l)) continue;
-        op_pose_canonical(f, l, 1.0, a, R + 9 * n, t + 3 * n);
-        n++;
-    }
+    n = op_candidates(&T, c, 1.0, 1.0, 1.0, D, l);
+    for (i = 0; i < n; i++) op_pose_canonical(f, l[i], 1.0, a, R + 9 * i, t + 3 * i);
     return n;
 }
