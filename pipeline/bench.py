@@ -70,7 +70,8 @@ THESIS_TIME = {
 
 #: targets from the solver-core issue (#2)
 TARGETS = {"orthogonal_over_kneip_max": 0.5, "orthogonal_ns_max": 150.0,
-           "olae_tailored_over_general_max": 0.9}
+           "olae_tailored_over_general_max": 0.9,
+           "estimate_pose_4_batch_ns_max": 400.0, "estimate_pose_call_ns_max": 5000.0}
 
 P3P_VARIANTS = ("kneip", "kneip_normalized", "kneip_orthogonal", "kneip_square")
 P3P_CODES = {"kneip": 0, "kneip_normalized": 1, "kneip_orthogonal": 2, "kneip_square": 3}
@@ -445,12 +446,14 @@ def _time_p3p_c(f, P, u, reps, rounds, variants):
 
     codes = np.array([P3P_CODES[v] for v in variants], dtype=np.intc)
     ns, chk = _core.bench_p3p(f, P, 1.0, float(u), int(reps), int(rounds), codes)
-    res = {}
-    for k, v in enumerate(variants):
-        col = ns[:, k]
-        res[v] = {"ns": float(col.min()), "ns_mean": float(col.mean()), "ns_median": float(np.median(col)), "ns_min": float(col.min()),
-                  "ns_rounds": [float(x) for x in col]}
-    return res, float(chk)
+    return {v: _clock_stats(ns[0, :, k], ns[1, :, k]) for k, v in enumerate(variants)}, float(chk)
+
+
+def _clock_stats(wall, cpu) -> dict:
+    """Per-solve times over the rounds: ``ns`` (wall, least disturbed round), ``cpu_ns`` (thread CPU time)."""
+    return {"ns": float(wall.min()), "cpu_ns": float(cpu.min()), "ns_median": float(np.median(wall)),
+            "cpu_ns_median": float(np.median(cpu)), "ns_mean": float(wall.mean()),
+            "ns_rounds": [float(x) for x in wall], "cpu_ns_rounds": [float(x) for x in cpu]}
 
 
 def _olae_problems(body: np.ndarray, count: int, seed: int, noise: float = 1e-4):
@@ -475,8 +478,9 @@ def run_time(cfg: Config, prog: Progress) -> dict:
     out = {"method": ("ns per solve, clock_gettime(CLOCK_MONOTONIC) around the C loop "
                       "(pipeline._core.bench_p3p / bench_olae); solvers alternated A,B,C,D,A,B,... "
                       f"for {cfg.rounds} rounds. ns = the least disturbed (minimum) round, % reductions from "
-                      "those; the median round beside it; per-round values in report.json. The thesis averaged "
-                      "its ten MATLAB rounds"),
+                      "those; the median round beside it; cpu ns = the same loop on CLOCK_THREAD_CPUTIME_ID "
+                      "(the thread's CPU time, like the thesis's MATLAB cputime; robust to a loaded machine); "
+                      "per-round values in report.json. The thesis averaged its ten MATLAB rounds"),
            "rounds": cfg.rounds, "p3p": {}, "olae": {}, "python": {}, "opencv": {}, "poselib": None}
     have_p3p = _have_core("bench_p3p")
     have_olae = _have_core("bench_olae")
@@ -537,8 +541,7 @@ def run_time(cfg: Config, prog: Progress) -> dict:
             for mode, cm, reps in (("one_problem", cam[:1], cfg.olae_reps_one),
                                    ("100_problems", cam[:100], cfg.olae_reps_many)):
                 ns, _ = _core.bench_olae(body_c, np.ascontiguousarray(cm), int(reps), int(cfg.rounds))
-                res[mode] = {name: {"ns": float(ns[:, k].min()), "ns_mean": float(ns[:, k].mean()), "ns_median": float(np.median(ns[:, k])),
-                                    "ns_min": float(ns[:, k].min()), "ns_rounds": [float(x) for x in ns[:, k]]}
+                res[mode] = {name: _clock_stats(ns[0, :, k], ns[1, :, k])
                              for k, name in enumerate(("olae", "olae_tailored"))}
                 res[mode]["reps"] = reps
             out["olae"][label] = res
@@ -579,6 +582,9 @@ def _time_headline(t: dict) -> dict:
     b3 = t["p3p"].get("3", {}).get("batch")
     if b3:
         k, o = b3["kneip"]["ns"], b3["kneip_orthogonal"]["ns"]
+        h["kneip_cpu_ns"] = b3["kneip"]["cpu_ns"]
+        h["kneip_orthogonal_cpu_ns"] = b3["kneip_orthogonal"]["cpu_ns"]
+        h["orthogonal_over_kneip_cpu"] = b3["kneip_orthogonal"]["cpu_ns"] / b3["kneip"]["cpu_ns"]
         h["kneip_ns"] = k
         h["kneip_orthogonal_ns"] = o
         h["orthogonal_over_kneip"] = o / k
@@ -587,6 +593,7 @@ def _time_headline(t: dict) -> dict:
     ol = t["olae"].get("rect u=3", {}).get("100_problems")
     if ol:
         r = ol["olae_tailored"]["ns"] / ol["olae"]["ns"]
+        h["olae_tailored_over_general_cpu"] = ol["olae_tailored"]["cpu_ns"] / ol["olae"]["cpu_ns"]
         h["olae_tailored_over_general"] = r
         h["olae_tailored_over_general_ok"] = bool(r <= TARGETS["olae_tailored_over_general_max"])
     return h
@@ -595,7 +602,8 @@ def _time_headline(t: dict) -> dict:
 def time_tables(t: dict, md: bool = False) -> str:
     tab = _md_table if md else _table
     parts = []
-    headers = ["u", "problems", "solver", "ns/solve", "median", "% red.", "thesis % red.", "thesis ms"]
+    headers = ["u", "problems", "solver", "ns/solve", "median", "cpu ns", "% red.", "% red. cpu", "thesis % red.",
+               "thesis ms"]
     rows = []
     for u in ("3", "1"):
         res_u = t["p3p"].get(u, {})
@@ -610,6 +618,8 @@ def time_tables(t: dict, md: bool = False) -> str:
                 if v not in res:
                     continue
                 ns = res[v]["ns"]
+                base = None if v == "kneip" else "kneip" if v == "kneip_normalized" else "kneip_normalized"
+                redc = _pct_reduction(res[base]["cpu_ns"], res[v]["cpu_ns"]) if base else ""
                 if v == "kneip":
                     red, thr = "", ""
                 elif v == "kneip_normalized":
@@ -629,7 +639,8 @@ def time_tables(t: dict, md: bool = False) -> str:
                 elif mode == "100_problems" and u == "3" and v in THESIS_TIME["table8"][3]:
                     thms = THESIS_TIME["table8"][3][v]
                 rows.append([u, label, v, _fmt(ns, ".1f"), _fmt(res[v]["ns_median"], ".1f"),
-                             _fmt(red, ".1f") if red != "" else "", _fmt(thr, ".1f") if thr != "" else "",
+                             _fmt(res[v]["cpu_ns"], ".1f"), _fmt(red, ".1f") if red != "" else "",
+                             _fmt(redc, ".1f") if redc != "" else "", _fmt(thr, ".1f") if thr != "" else "",
                              thms])
     if rows:
         parts.append("P3P, timed in C (% reduction: normalized vs kneip; tailored vs normalized)\n"
@@ -643,17 +654,19 @@ def time_tables(t: dict, md: bool = False) -> str:
                 continue
             mlabel = f"{1 if mode == 'one_problem' else 100} x {r.get('reps', '?')}"
             g, tl = r["olae"]["ns"], r["olae_tailored"]["ns"]
+            gc, tc = r["olae"]["cpu_ns"], r["olae_tailored"]["cpu_ns"]
             thesis = None
             if label.startswith("rect"):
                 u = int(label[-1])
                 tb = THESIS_TIME["table9" if mode == "one_problem" else "table10"].get(u)
                 thesis = tb["reduction_pct"] if tb else None
             rows.append([label, mlabel, _fmt(g, ".1f"), _fmt(tl, ".1f"), _fmt(tl / g, ".3f"),
-                         _fmt(_pct_reduction(g, tl), ".1f"), _fmt(thesis, ".1f") if thesis else ""])
+                         _fmt(_pct_reduction(g, tl), ".1f"), _fmt(gc, ".1f"), _fmt(tc, ".1f"),
+                         _fmt(_pct_reduction(gc, tc), ".1f"), _fmt(thesis, ".1f") if thesis else ""])
     if rows:
         parts.append("\nOLAE, timed in C\n" if not md else "\n**OLAE, timed in C**\n")
         parts.append(tab(["problem", "problems", "general ns", "tailored ns", "tailored/general", "% red.",
-                          "thesis % red."], rows))
+                          "general cpu ns", "tailored cpu ns", "% red. cpu", "thesis % red."], rows))
     rows = [[k, _fmt(v, ".0f")] for k, v in t["python"].items()]
     rows += [[k, _fmt(v, ".0f")] for k, v in t["opencv"].items()]
     if t.get("poselib"):
@@ -670,11 +683,13 @@ def time_tables(t: dict, md: bool = False) -> str:
                          f"{'met' if h['orthogonal_over_kneip_ok'] else 'NOT met'}); "
                          f"kneip_orthogonal = {h['kneip_orthogonal_ns']:.1f} ns "
                          f"(target <= {TARGETS['orthogonal_ns_max']:.0f}: "
-                         f"{'met' if h['orthogonal_ns_ok'] else 'NOT met'}) [batch, u=3]")
+                         f"{'met' if h['orthogonal_ns_ok'] else 'NOT met'}) [batch, u=3; thread CPU time: "
+                         f"{h['kneip_orthogonal_cpu_ns']:.1f} ns, ratio {h['orthogonal_over_kneip_cpu']:.3f}]")
         if "olae_tailored_over_general" in h:
             lines.append(f"OLAE tailored / general = {h['olae_tailored_over_general']:.3f} "
                          f"(target <= {TARGETS['olae_tailored_over_general_max']}: "
-                         f"{'met' if h['olae_tailored_over_general_ok'] else 'NOT met'}) [100 problems, rect u=3]")
+                         f"{'met' if h['olae_tailored_over_general_ok'] else 'NOT met'}) [100 problems, rect u=3; "
+                         f"thread CPU time: {h['olae_tailored_over_general_cpu']:.3f}]")
         parts.append("\n" + ("\n\n" if md else "\n").join(lines))
     return "\n".join(parts)
 
@@ -885,7 +900,7 @@ def run_noise(cfg: Config, prog: Progress) -> dict:
             vv = np.ascontiguousarray([c["vis"] for c in ok4], dtype=np.uint8)
             for m, flag in (("P3P + OLAE", 0), ("P3P + OLAE + GN", 1)):
                 ns, _ = _core.bench_pose(_target_blob(target), bb, vv, flag, 1, 3)
-                c_loop.setdefault(m, []).append((float(ns.min()), len(ok4)))
+                c_loop.setdefault(m, []).append((float(ns[0].min()), len(ok4)))
         cells: dict = {}
         for ci, cs in enumerate(cases):
             vis, uv, b = cs["vis"], cs["uv"], cs["b"]
@@ -1154,7 +1169,8 @@ def run_pose(cfg: Config, prog: Progress) -> dict:
                     ns, _ = _core.bench_pose(_target_blob(target), np.ascontiguousarray(b[:m]),
                                              np.ascontiguousarray(vis[:m], dtype=np.uint8), 1 if gn else 0,
                                              reps, cfg.rounds)
-                    row[label + " C loop ns/frame"] = float(ns.min())
+                    row[label + " C loop ns/frame"] = float(ns[0].min())
+                    row[label + " C loop cpu ns/frame"] = float(ns[1].min())
         idx = np.flatnonzero(vis[0])
         obj = np.ascontiguousarray(P[idx])
         img = np.ascontiguousarray(uv[0, idx])
@@ -1192,6 +1208,13 @@ def pose_table(ps: dict, md: bool = False) -> str:
         rows.append([k] + vals)
     heads = ["3U, camera " + ps["camera"]] + [f"{r['visible']} visible ({r['frames']} frames)" for r in ps["rows"]]
     note = f"\n{ps['note']}" if ps.get("note") else ""
+    r4 = next((r for r in ps["rows"] if r["visible"] == 4), None)
+    if r4 and "estimate_pose C loop ns/frame" in r4:
+        c, call = r4["estimate_pose C loop ns/frame"], r4["estimate_pose per call ns"]
+        note += (f"\n\nestimate_pose, 4 visible: {c:.0f} ns/frame in a C loop (target <= "
+                 f"{TARGETS['estimate_pose_4_batch_ns_max']:.0f}: {'met' if c <= TARGETS['estimate_pose_4_batch_ns_max'] else 'NOT met'}), "
+                 f"{call / 1000:.1f} us per call from Python (target <= {TARGETS['estimate_pose_call_ns_max'] / 1000:.0f}: "
+                 f"{'met' if call <= TARGETS['estimate_pose_call_ns_max'] else 'NOT met'})")
     return (_md_table if md else _table)(heads, rows) + note
 
 

@@ -198,6 +198,7 @@ def _run_cli(*args):
 @pytest.mark.parametrize("args, words", [
     (["--only", "speed"], "unknown part"),
     (["--only", "accuracy,bogus"], "unknown part"),
+    (["--only", ""], "unknown part"),
     (["--trials", "0"], "positive"),
     (["--trials", "-3"], "positive"),
 ])

@@ -457,9 +457,10 @@ fail:
 
 /* ===== section: bench ===== */
 /*
- * Timing loops for `orthopose bench` (pipeline/bench.py).  The clock
- * (CLOCK_MONOTONIC) is read around a whole C loop, so neither Python nor
- * NumPy blurs the comparison.  Solvers are alternated round by round as the
+ * Timing loops for `orthopose bench` (pipeline/bench.py).  The clocks
+ * (CLOCK_MONOTONIC, and CLOCK_THREAD_CPUTIME_ID: the thread's CPU time, as
+ * the thesis's MATLAB cputime) are read around a whole C loop, so neither
+ * Python nor NumPy blurs the comparison.  Solvers are alternated round by round as the
  * thesis did (ch. IV.F: A, B, A, B, ...).  Every result feeds a checksum that
  * is returned, so the compiler cannot drop the work; the core functions live
  * in other translation units and are not inlined.  Geometry that is fixed
@@ -484,6 +485,15 @@ static double op_bench_now_ns(void)
 {
     struct timespec ts;
     clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec * 1e9 + (double)ts.tv_nsec;
+}
+
+/* CPU time of this thread (what the thesis's MATLAB cputime measured): does
+ * not count the time the thread waited for a core on a loaded machine. */
+static double op_bench_cpu_ns(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
     return (double)ts.tv_sec * 1e9 + (double)ts.tv_nsec;
 }
 
@@ -535,7 +545,8 @@ PyDoc_STRVAR(bench_p3p_doc,
 "bearings, points: (M, 3, 3) float64.  For each of `rounds` rounds and each\n"
 "solver code in `solvers` in turn (0 kneip, 1 kneip_normalized,\n"
 "2 kneip_orthogonal(a, b), 3 kneip_square(a)), solves every problem `reps`\n"
-"times in a row and returns ns per solve, shape (rounds, len(solvers)).");
+"times in a row and returns ns per solve, shape (2, rounds, len(solvers)):\n"
+"[0] CLOCK_MONOTONIC, [1] CLOCK_THREAD_CPUTIME_ID.");
 
 static PyObject *bench_p3p(PyObject *self, PyObject *args)
 {
@@ -564,7 +575,7 @@ static PyObject *bench_p3p(PyObject *self, PyObject *args)
         const double *f = (const double *)PyArray_DATA(fa);
         const double *P = (const double *)PyArray_DATA(Pa);
         const int *codes = (const int *)PyArray_DATA(sa);
-        npy_intp dims[2];
+        npy_intp dims[3];
         double *res, chk = 0.0;
         op_orthogonal_geometry g;
         int k, bad = 0;
@@ -583,17 +594,19 @@ static PyObject *bench_p3p(PyObject *self, PyObject *args)
             PyErr_SetString(PyExc_ValueError, "a and b must be positive and finite");
             goto fail;
         }
-        dims[0] = (npy_intp)rounds;
-        dims[1] = K;
-        out = (PyArrayObject *)PyArray_SimpleNew(2, dims, NPY_DOUBLE);
+        dims[0] = 2;
+        dims[1] = (npy_intp)rounds;
+        dims[2] = K;
+        out = (PyArrayObject *)PyArray_SimpleNew(3, dims, NPY_DOUBLE);
         if (!out) goto fail;
         res = (double *)PyArray_DATA(out);
         Py_BEGIN_ALLOW_THREADS
         for (r = 0; r < rounds; r++) {
             for (k = 0; k < K; k++) {
-                double R[36], t[12], t0, t1;
+                double R[36], t[12], t0, t1, c0, c1;
                 npy_intp m;
                 Py_ssize_t rep;
+                c0 = op_bench_cpu_ns();
                 t0 = op_bench_now_ns();
                 switch (codes[k]) {
                 case OPB_KNEIP:
@@ -610,7 +623,9 @@ static PyObject *bench_p3p(PyObject *self, PyObject *args)
                     break;
                 }
                 t1 = op_bench_now_ns();
+                c1 = op_bench_cpu_ns();
                 res[r * K + k] = (t1 - t0) / ((double)M * (double)reps);
+                res[(rounds + r) * K + k] = (c1 - c0) / ((double)M * (double)reps);
             }
         }
         Py_END_ALLOW_THREADS
@@ -633,7 +648,8 @@ PyDoc_STRVAR(bench_olae_doc,
 "bench_olae(body, cam, reps, rounds) -> (ns, checksum)\n\n"
 "body (N, 3), cam (M, N, 3) float64.  Alternates general OLAE (column 0) and\n"
 "tailored OLAE on the target precomputed once from `body` (column 1); each\n"
-"problem is solved `reps` times in a row; ns per solve, shape (rounds, 2).");
+"problem is solved `reps` times in a row; ns per solve, shape (2, rounds, 2):\n"
+"[0] CLOCK_MONOTONIC, [1] CLOCK_THREAD_CPUTIME_ID.");
 
 static PyObject *bench_olae(PyObject *self, PyObject *args)
 {
@@ -659,7 +675,7 @@ static PyObject *bench_olae(PyObject *self, PyObject *args)
         const npy_intp M = PyArray_DIM(ca, 0);
         const double *body = (const double *)PyArray_DATA(ba);
         const double *cam = (const double *)PyArray_DATA(ca);
-        npy_intp dims[2];
+        npy_intp dims[3];
         double *res, chk = 0.0;
         op_olae_target tg;
         Py_ssize_t r;
@@ -667,18 +683,20 @@ static PyObject *bench_olae(PyObject *self, PyObject *args)
             PyErr_SetString(PyExc_ValueError, "body points unusable for the tailored OLAE");
             goto fail;
         }
-        dims[0] = (npy_intp)rounds;
-        dims[1] = 2;
-        out = (PyArrayObject *)PyArray_SimpleNew(2, dims, NPY_DOUBLE);
+        dims[0] = 2;
+        dims[1] = (npy_intp)rounds;
+        dims[2] = 2;
+        out = (PyArrayObject *)PyArray_SimpleNew(3, dims, NPY_DOUBLE);
         if (!out) goto fail;
         res = (double *)PyArray_DATA(out);
         Py_BEGIN_ALLOW_THREADS
         for (r = 0; r < rounds; r++) {
             int k;
             for (k = 0; k < 2; k++) {
-                double R[9], t[3], t0, t1;
+                double R[9], t[3], t0, t1, c0, c1;
                 npy_intp m;
                 Py_ssize_t rep;
+                c0 = op_bench_cpu_ns();
                 t0 = op_bench_now_ns();
                 if (k == 0) {
                     for (m = 0; m < M; m++)
@@ -690,7 +708,9 @@ static PyObject *bench_olae(PyObject *self, PyObject *args)
                             chk += op_olae_tailored(&tg, cam + 3 * N * m, R, t) + t[0];
                 }
                 t1 = op_bench_now_ns();
+                c1 = op_bench_cpu_ns();
                 res[r * 2 + k] = (t1 - t0) / ((double)M * (double)reps);
+                res[(rounds + r) * 2 + k] = (c1 - c0) / ((double)M * (double)reps);
             }
         }
         Py_END_ALLOW_THREADS
@@ -719,7 +739,7 @@ PyDoc_STRVAR(bench_pose_doc,
 "target: the blob of pose_target_init; bearings (M, N, 3) float64; visible\n"
 "(M, N) uint8; flags as estimate_pose (1 = Gauss-Newton).  Runs\n"
 "op_estimate_pose over the M frames `reps` times per round; ns per frame,\n"
-"shape (rounds,).");
+"shape (2, rounds): [0] CLOCK_MONOTONIC, [1] CLOCK_THREAD_CPUTIME_ID.");
 
 static PyObject *bench_pose(PyObject *self, PyObject *args)
 {
@@ -761,19 +781,21 @@ static PyObject *bench_pose(PyObject *self, PyObject *args)
         const int N = tg->n;
         const double *f = (const double *)PyArray_DATA(fa);
         const unsigned char *vis = (const unsigned char *)PyArray_DATA(va);
-        npy_intp dims[1];
+        npy_intp dims[2];
         double *res, chk = 0.0;
         Py_ssize_t r;
-        dims[0] = (npy_intp)rounds;
-        out = (PyArrayObject *)PyArray_SimpleNew(1, dims, NPY_DOUBLE);
+        dims[0] = 2;
+        dims[1] = (npy_intp)rounds;
+        out = (PyArrayObject *)PyArray_SimpleNew(2, dims, NPY_DOUBLE);
         if (!out) goto fail;
         res = (double *)PyArray_DATA(out);
         Py_BEGIN_ALLOW_THREADS
         for (r = 0; r < rounds; r++) {
-            double R[9], t[3], rms, resid[OP_POSE_MAX_POINTS], t0, t1;
+            double R[9], t[3], rms, resid[OP_POSE_MAX_POINTS], t0, t1, c0, c1;
             int triple[3], ncand;
             npy_intp m;
             Py_ssize_t rep;
+            c0 = op_bench_cpu_ns();
             t0 = op_bench_now_ns();
             for (rep = 0; rep < reps; rep++)
                 for (m = 0; m < M; m++) {
@@ -783,7 +805,9 @@ static PyObject *bench_pose(PyObject *self, PyObject *args)
                     if (ok) chk += t[2];
                 }
             t1 = op_bench_now_ns();
+            c1 = op_bench_cpu_ns();
             res[r] = (t1 - t0) / ((double)M * (double)reps);
+            res[rounds + r] = (c1 - c0) / ((double)M * (double)reps);
         }
         Py_END_ALLOW_THREADS
         Py_DECREF(fa);
