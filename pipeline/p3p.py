@@ -458,8 +458,10 @@ def _general_numpy(f, g, normalized):
 def _orthogonal_numpy(f, a, b):
     N = f.shape[0]
     ok = _valid_bearings(f) & np.isfinite(a) & np.isfinite(b) & (a > 0) & (b > 0)
+    u = np.where(ok, b, 1.0) / np.where(ok, a, 1.0)
+    ok &= (u * u > 0) & np.isfinite(u * u) & np.isfinite(1.0 / (u * u))  # b / a representable
     a = np.where(ok, a, 1.0)
-    u = np.where(ok, b, 1.0) / a
+    u = np.where(ok, u, 1.0)
     fs = np.where(ok[:, None, None], f, np.eye(3))
     fr = _tau_frame(fs)
     coeffs = _coeffs_orthogonal(fr, u)
