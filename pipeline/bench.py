@@ -882,7 +882,7 @@ def run_noise(cfg: Config, prog: Progress) -> dict:
            "estimate_pose": estimate_pose is not None, "cells": [], "summary": {}}
     per_method = {m: {"speed": [], "rot_deg": [], "pos": [], "ns": [], "fail": 0, "n": 0, "skipped": 0,
                       "errors": {}} for m in NOISE_METHODS}
-    pair = {"olae": [], "gn": []}
+    pair = {"olae": [], "gn": [], "sq": [], "gn_sq": []}
     n_vis = []
     n_cone = []
     c_loop: dict = {}
@@ -979,6 +979,9 @@ def run_noise(cfg: Config, prog: Progress) -> dict:
             if "P3P + OLAE" in sp_case and "P3P + OLAE + GN" in sp_case:
                 pair["olae"].append(sp_case["P3P + OLAE"])
                 pair["gn"].append(sp_case["P3P + OLAE + GN"])
+            if "cv2 SQPNP (all visible)" in sp_case and "P3P + OLAE + GN" in sp_case:
+                pair["sq"].append(sp_case["cv2 SQPNP (all visible)"])
+                pair["gn_sq"].append(sp_case["P3P + OLAE + GN"])
             if ci % 50 == 49:
                 prog.step(f"noise {tname}", 50 / max(1, len(cases)) * 10)
         for (rm, sg), cell in sorted(cells.items()):
@@ -1013,6 +1016,10 @@ def run_noise(cfg: Config, prog: Progress) -> dict:
         out["gn_vs_olae"] = {"cases": int(o.size), "gn_better_fraction": float(np.mean(g < o)),
                              "median_speed_ratio_gn_over_olae": float(np.median(g / np.maximum(o, 1e-300))),
                              "mean_speed_olae": float(o.mean()), "mean_speed_gn": float(g.mean())}
+    if pair["sq"]:
+        q, g = np.array(pair["sq"]), np.array(pair["gn_sq"])
+        out["gn_vs_sqpnp"] = {"cases": int(q.size), "median_speed_ratio_gn_over_sqpnp":
+                              float(np.median(g / np.maximum(q, 1e-300))), "gn_better_fraction": float(np.mean(g < q))}
     out["visible_count_histogram"] = {str(k): int(v) for k, v in zip(*np.unique(n_vis, return_counts=True))}
     out["cone_visibility"] = {"fraction_below_4": float(np.mean(np.array(n_cone) < 4)),
                               "histogram": {str(k): int(v) for k, v in zip(*np.unique(n_cone, return_counts=True))}}
@@ -1073,6 +1080,11 @@ def noise_tables(nz: dict, cfg_head_range: float, cfg_head_sigma: float, md: boo
                      f"{100 * g['gn_better_fraction']:.1f} % of {g['cases']} cases; median ratio GN/OLAE "
                      f"{g['median_speed_ratio_gn_over_olae']:.3f}; mean score OLAE {g['mean_speed_olae']:.4g}, "
                      f"GN {g['mean_speed_gn']:.4g}.")
+    q = nz.get("gn_vs_sqpnp")
+    if q:
+        parts.append(f"Gauss-Newton vs OpenCV SQPNP (globally optimal PnP) on the {q['cases']} cases both solved: "
+                     f"median SPEED ratio GN/SQPNP {q['median_speed_ratio_gn_over_sqpnp']:.3f}, GN lower in "
+                     f"{100 * q['gn_better_fraction']:.1f} %.")
     return "\n".join(parts)
 
 
