@@ -33,6 +33,7 @@ int op_pose_target_init(op_pose_target *tg, const double *P, int n, const int *i
         T->a = a[i];
         T->b = b[i];
         T->square = (fabs(a[i] - b[i]) <= 1e-12 * fabs(a[i]));
+        T->mask = (1u << T->i) | (1u << T->j) | (1u << T->k);
         for (k = 0; k < 9; ++k) T->R_bc[k] = R_bc[9 * i + k];
         for (k = 0; k < 3; ++k) T->t_bc[k] = t_bc[3 * i + k];
         if (!op_orthogonal_geometry_init(&T->geo, a[i], b[i])) return 0;
@@ -356,6 +357,7 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
     int order[OP_POSE_TRIPLE_TRIES];
     double oscore[OP_POSE_TRIPLE_TRIES];
     int n, i, k, m, nseen = 0, ntry = 0, used = -1, ijk[3];
+    unsigned smask = 0;
     double R0[9], t0[3];
 
     *n_candidates = 0;
@@ -379,6 +381,7 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
         nn = 1.0 / nn;
         for (k = 0; k < 3; ++k) bn[3 * i + k] = fi[k] * nn;
         seen[i] = 1;
+        smask |= 1u << i;
         ++nseen;
     }
     if (nseen < 4) {
@@ -390,7 +393,7 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
         const op_pose_triple *T = &tg->tr[m];
         double sc;
         int pos;
-        if (!seen[T->i] || !seen[T->j] || !seen[T->k]) continue;
+        if ((T->mask & smask) != T->mask) continue;
         sc = tri_score(bn + 3 * T->i, bn + 3 * T->j, bn + 3 * T->k);
         pos = ntry;
         while (pos > 0 && oscore[pos - 1] < sc) --pos;
@@ -459,48 +462,102 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
     }
     /* 5. OLAE over every seen emitter, each placed along its bearing at the depth nearest the prediction
      *    (ch. V.A), then the translation refitted for OLAE's rotation; OP_POSE_OLAE_PASSES passes, each
-     *    placing the points from the previous pass's pose */
+     *    placing the points from the previous pass's pose.  OLAE is solved relative to the last rotation
+     *    R0 (no CRP singularity): the placed points are turned by R0^T, R = R0 R'', t = R0 t''. */
     {
-        double pc[3 * OP_POSE_MAX_POINTS], cb[3] = {0, 0, 0}, B[9] = {0}, q[3], inv = 1.0 / nseen;
-        int r, c, pass;
+        double cb[3] = {0, 0, 0}, B[9], inv = 1.0 / nseen;
+        double b00 = 0, b01 = 0, b02 = 0, b11 = 0, b12 = 0, b22 = 0;
+        int pass;
         for (i = 0; i < n; ++i)
-            if (seen[i])
-                for (k = 0; k < 3; ++k) cb[k] += tg->P[3 * i + k];
-        for (k = 0; k < 3; ++k) cb[k] *= inv;
+            if (seen[i]) {
+                cb[0] += tg->P[3 * i];
+                cb[1] += tg->P[3 * i + 1];
+                cb[2] += tg->P[3 * i + 2];
+            }
+        cb[0] *= inv;
+        cb[1] *= inv;
+        cb[2] *= inv;
         for (i = 0; i < n; ++i) {
+            double q0, q1, q2;
             if (!seen[i]) continue;
-            for (k = 0; k < 3; ++k) q[k] = tg->P[3 * i + k] - cb[k];
-            for (r = 0; r < 3; ++r)
-                for (c = 0; c < 3; ++c) B[3 * r + c] += q[r] * q[c];
+            q0 = tg->P[3 * i] - cb[0];
+            q1 = tg->P[3 * i + 1] - cb[1];
+            q2 = tg->P[3 * i + 2] - cb[2];
+            b00 += q0 * q0;
+            b01 += q0 * q1;
+            b02 += q0 * q2;
+            b11 += q1 * q1;
+            b12 += q1 * q2;
+            b22 += q2 * q2;
         }
+        B[0] = b00;
+        B[1] = B[3] = b01;
+        B[2] = B[6] = b02;
+        B[4] = b11;
+        B[5] = B[7] = b12;
+        B[8] = b22;
         for (pass = 0; pass < OP_POSE_OLAE_PASSES; ++pass) {
-            double cc[3] = {0, 0, 0}, A[9] = {0}, C[9] = {0}, X[3], qc[3], rr;
+            /* placed points in the R0 frame: u_i = R0^T (r_i b_i), r_i = (R0 P_i + t0) . b_i */
+            double u[3 * OP_POSE_MAX_POINTS], cu[3] = {0, 0, 0}, A[9], C[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+            double a00 = 0, a01 = 0, a02 = 0, a11 = 0, a12 = 0, a22 = 0, Rp[9], tp[3];
             for (i = 0; i < n; ++i) {
+                const double *b = bn + 3 * i;
+                double X[3], rr, v0, v1, v2;
                 if (!seen[i]) continue;
                 xform(R0, t0, tg->P + 3 * i, X);
-                rr = X[0] * bn[3 * i] + X[1] * bn[3 * i + 1] + X[2] * bn[3 * i + 2];
-                for (k = 0; k < 3; ++k) {
-                    pc[3 * i + k] = rr * bn[3 * i + k];
-                    cc[k] += pc[3 * i + k];
-                }
+                rr = X[0] * b[0] + X[1] * b[1] + X[2] * b[2];
+                v0 = rr * b[0];
+                v1 = rr * b[1];
+                v2 = rr * b[2];
+                u[3 * i] = R0[0] * v0 + R0[3] * v1 + R0[6] * v2;
+                u[3 * i + 1] = R0[1] * v0 + R0[4] * v1 + R0[7] * v2;
+                u[3 * i + 2] = R0[2] * v0 + R0[5] * v1 + R0[8] * v2;
+                cu[0] += u[3 * i];
+                cu[1] += u[3 * i + 1];
+                cu[2] += u[3 * i + 2];
             }
-            for (k = 0; k < 3; ++k) cc[k] *= inv;
+            cu[0] *= inv;
+            cu[1] *= inv;
+            cu[2] *= inv;
             for (i = 0; i < n; ++i) {
+                double w0, w1, w2, q0, q1, q2;
                 if (!seen[i]) continue;
-                for (k = 0; k < 3; ++k) {
-                    q[k] = tg->P[3 * i + k] - cb[k];
-                    qc[k] = pc[3 * i + k] - cc[k];
-                }
-                for (r = 0; r < 3; ++r)
-                    for (c = 0; c < 3; ++c) {
-                        A[3 * r + c] += qc[r] * qc[c];
-                        C[3 * r + c] += qc[r] * q[c];
-                    }
+                w0 = u[3 * i] - cu[0];
+                w1 = u[3 * i + 1] - cu[1];
+                w2 = u[3 * i + 2] - cu[2];
+                q0 = tg->P[3 * i] - cb[0];
+                q1 = tg->P[3 * i + 1] - cb[1];
+                q2 = tg->P[3 * i + 2] - cb[2];
+                a00 += w0 * w0;
+                a01 += w0 * w1;
+                a02 += w0 * w2;
+                a11 += w1 * w1;
+                a12 += w1 * w2;
+                a22 += w2 * w2;
+                C[0] += w0 * q0;
+                C[1] += w0 * q1;
+                C[2] += w0 * q2;
+                C[3] += w1 * q0;
+                C[4] += w1 * q1;
+                C[5] += w1 * q2;
+                C[6] += w2 * q0;
+                C[7] += w2 * q1;
+                C[8] += w2 * q2;
             }
-            if (!op_olae_from_moments(A, B, C, cb, cc, R0, R, t)) {
+            A[0] = a00;
+            A[1] = A[3] = a01;
+            A[2] = A[6] = a02;
+            A[4] = a11;
+            A[5] = A[7] = a12;
+            A[8] = a22;
+            if (!op_olae_from_moments(A, B, C, cb, cu, 0, Rp, tp)) {
                 fail_out(n, R, t, triple, residual_rad, residuals_rad);
                 return 0;
             }
+            for (i = 0; i < 3; ++i)
+                for (k = 0; k < 3; ++k)
+                    R[3 * i + k] = R0[3 * i] * Rp[k] + R0[3 * i + 1] * Rp[3 + k] + R0[3 * i + 2] * Rp[6 + k];
+            for (i = 0; i < 3; ++i) t[i] = R0[3 * i] * tp[0] + R0[3 * i + 1] * tp[1] + R0[3 * i + 2] * tp[2];
             refit_translation(tg, bn, seen, R, t);
             for (k = 0; k < 9; ++k) R0[k] = R[k];
             for (k = 0; k < 3; ++k) t0[k] = t[k];

@@ -47,6 +47,7 @@
 typedef struct {
     int i, j, k;            /* emitter indices; right angle at j */
     int square;             /* a == b: the square solver */
+    unsigned mask;          /* (1 << i) | (1 << j) | (1 << k) */
     double a, b;            /* |P_j - P_i|, |P_k - P_j| */
     double R_bc[9];         /* canonical -> body: X_body = R_bc X_canon + t_bc */
     double t_bc[3];
