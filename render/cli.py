@@ -68,10 +68,12 @@ def add_parser(subparsers) -> None:
                    help="up to N false blobs (sun glints) on the body per frame [0]")
     g.add_argument("--earth", action="store_true", help="a bright Earth-limb region in the background")
     g = p.add_argument_group("trajectory")
-    g.add_argument("--trajectory", default="approach", choices=["approach", "flyaround", "tumble", "random"],
+    g.add_argument("--trajectory", default="approach", metavar="KIND|FILE.tum",
                    help="approach: range from --range-start to --range-end; flyaround: one full turn at --range; "
-                        "tumble: rotating at --rate-deg at --range; random: independent poses [approach]")
-    g.add_argument("--frames", type=int, default=100, metavar="N", help="number of frames [100]")
+                        "tumble: rotating at --rate-deg at --range; random: independent poses; or a TUM file of "
+                        "T_cam_target poses (one frame a line; --frames takes the first N) [approach]")
+    g.add_argument("--frames", type=int, default=None, metavar="N",
+                   help="number of frames [100, or all poses of a TUM file]")
     g.add_argument("--fps", type=float, default=10.0, help="frame rate for the timestamps [10]")
     g.add_argument("--range-start", type=float, default=15.0, metavar="M", help="approach start range, m [15]")
     g.add_argument("--range-end", type=float, default=1.0, metavar="M", help="approach end range, m [1]")
@@ -133,7 +135,13 @@ def run(args) -> int:
     from .sensor import Sensor
     from .trajectory import check_trajectory, make_trajectory
 
-    if args.frames < 1:
+    from .trajectory import TRAJECTORIES
+
+    from_file = args.trajectory not in TRAJECTORIES
+    if from_file and not (os.path.isfile(args.trajectory) or args.trajectory.endswith(".tum")):
+        raise UserError(f"unknown trajectory {args.trajectory!r}: use one of {', '.join(TRAJECTORIES)} "
+                        "or the path of a TUM pose file")
+    if args.frames is not None and args.frames < 1:
         raise UserError(f"--frames must be at least 1, got {args.frames}")
     if not args.fps > 0:
         raise UserError(f"--fps must be positive, got {args.fps}")
@@ -148,9 +156,22 @@ def run(args) -> int:
         raise UserError("--stars and --glints must be >= 0")
     target = load_target(args.target)
     camera = _scaled_camera(load_camera(args.camera), args.size)
-    R, t = make_trajectory(args.trajectory, args.frames, camera, seed=args.seed, fps=args.fps,
-                           range_start=args.range_start, range_end=args.range_end, range_=args.range,
-                           rate_deg=args.rate_deg, target=target)
+    if from_file:
+        from pipeline.tum import read_tum
+
+        if not os.path.isfile(args.trajectory):
+            raise UserError(f"trajectory file {args.trajectory!r} does not exist")
+        _, R, t = read_tum(args.trajectory)
+        if len(R) == 0:
+            raise UserError(f"trajectory file {args.trajectory}: no poses")
+        n = len(R) if args.frames is None else args.frames
+        if n > len(R):
+            raise UserError(f"--frames {n} but {args.trajectory} holds only {len(R)} poses")
+        R, t = R[:n], t[:n]
+    else:
+        R, t = make_trajectory(args.trajectory, 100 if args.frames is None else args.frames, camera,
+                               seed=args.seed, fps=args.fps, range_start=args.range_start,
+                               range_end=args.range_end, range_=args.range, rate_deg=args.rate_deg, target=target)
     in_view = check_trajectory(R, t, camera, target.box, target.positions)
     if not np.all(in_view):
         print(f"orthopose render: warning: the target is out of view in {int(np.sum(~in_view))} of "
@@ -163,6 +184,7 @@ def run(args) -> int:
                       sun_intensity=args.sun_intensity, stars=args.stars, glints=args.glints, earth=args.earth,
                       png_level=args.png_level)
     options = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items() if k not in _RUN_ONLY}
+    options["frames"] = len(R)
 
     out = args.out_dir
     try:

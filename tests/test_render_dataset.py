@@ -189,3 +189,20 @@ def test_malformed_yaml_and_unwritable_folder_and_no_opengl(tmp_path, reference)
     r = run(out, "--frames", 8, "--seed", 5, "--resume", *SMALL, env=env)
     assert r.returncode == 2 and "OpenGL" in r.stderr and "install" in r.stderr and "Traceback" not in r.stderr
     assert digests(out) == before
+
+
+def test_trajectory_from_a_tum_file(reference, tmp_path):
+    """Re-rendering a sequence's own groundtruth.tum (12 significant digits) gives the same poses,
+    emitter pixels to 1e-6 px and the same images (to a DN where a value sits on a rounding edge)."""
+    r = run(tmp_path / "re", "--trajectory", reference / "groundtruth.tum", "--seed", 5, "--camera", "lowcost640",
+            "--size", "160x120", "--stars", "20", "--glints", "2", "-q")
+    assert r.returncode == 0, r.stderr
+    assert open(tmp_path / "re" / "groundtruth.tum").read() == open(reference / "groundtruth.tum").read()
+    a = list(csv.DictReader(open(tmp_path / "re" / "emitters.csv")))
+    b = list(csv.DictReader(open(reference / "emitters.csv")))
+    assert [(x["frame"], x["id"], x["visible"]) for x in a] == [(x["frame"], x["id"], x["visible"]) for x in b]
+    assert max(abs(float(x[c]) - float(y[c])) for x, y in zip(a, b) for c in "uv") < 1e-6
+    for f in digests(reference):
+        i1 = cv2.imread(str(tmp_path / "re" / "frames" / f), cv2.IMREAD_UNCHANGED).astype(int)
+        i2 = cv2.imread(str(reference / "frames" / f), cv2.IMREAD_UNCHANGED).astype(int)
+        assert np.abs(i1 - i2).max() <= 1 and (i1 != i2).mean() < 0.01
