@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.camera import Camera
-from pipeline.errors import UserError
 from pipeline.target import Target
 from pipeline.tum import write_tum
 
