@@ -197,8 +197,9 @@ def write_groundtruth(out_dir: str, cfg: SceneConfig, options: dict) -> None:
     n = cfg.n_frames
     cfg.camera.save(os.path.join(out_dir, "camera.yaml"))
     tpath = os.path.join(out_dir, "target.yaml")
-    cfg.target.save(tpath + ".tmp")
-    os.replace(tpath + ".tmp", tpath)
+    tmp = f".tmp{os.getpid()}"  # shards may write the same files at the same time
+    cfg.target.save(tpath + tmp)
+    os.replace(tpath + tmp, tpath)
     write_tum(os.path.join(out_dir, "groundtruth.tum"), np.arange(n) / cfg.fps, cfg.R, cfg.t)
     lines = ["frame,id,u,v,visible\n"]
     for k in range(n):
@@ -206,17 +207,17 @@ def write_groundtruth(out_dir: str, cfg: SceneConfig, options: dict) -> None:
         for e, (u, v), vis in zip(cfg.target.emitters, st["uv"], st["visible"]):
             lines.append(f"{k},{e.id},{float(u)!r},{float(v)!r},{int(vis)}\n")
     cpath = os.path.join(out_dir, "emitters.csv")
-    with open(cpath + ".tmp", "w") as fh:
+    with open(cpath + tmp, "w") as fh:
         fh.writelines(lines)
-    os.replace(cpath + ".tmp", cpath)
+    os.replace(cpath + tmp, cpath)
     meta = {"orthopose_render": 1, "options": options, "seed": cfg.seed, "frames": n,
             "image": {"width": cfg.camera.width, "height": cfg.camera.height,
                       "channels": 3 if cfg.rgb else 1, "bit_depth": cfg.sensor.bit_depth},
             "versions": versions()}
     jpath = os.path.join(out_dir, "render.json")
-    with open(jpath + ".tmp", "w") as fh:
+    with open(jpath + tmp, "w") as fh:
         json.dump(meta, fh, indent=1, default=str)
-    os.replace(jpath + ".tmp", jpath)
+    os.replace(jpath + tmp, jpath)
 
 
 # ------------------------------------------------------------ workers
