@@ -58,7 +58,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import _core
 from .olae import olae
+
+_F64 = np.dtype(np.float64)
 
 #: constants of the C pose stage (OP_POSE_MAX_POINTS, _MAX_TRIPLES, _TRIPLE_TRIES, _GN_MAX_ITER, _OLAE_PASSES)
 MAX_POINTS = 16
@@ -71,7 +74,7 @@ _GN_COST_SLACK = 1e-9  # a step is kept unless it raises the cost by more than r
 _GN_STEP2_TOL = 1e-24  # converged: squared step (rad^2 + m^2 / (1 + |t|^2))
 
 
-@dataclass
+@dataclass(slots=True)
 class PoseResult:
     """Result of :func:`estimate_pose`, batch-first (``...`` = the bearings' batch shape).
 
@@ -95,8 +98,6 @@ def _target_blob(target) -> bytes:
     d = target.__dict__
     blob = d.get("_orthopose_pose_blob")
     if blob is None:
-        from . import _core
-
         P = np.ascontiguousarray(target.positions, dtype=float)
         _check_target(target, P)
         tr = target.triples[:MAX_TRIPLES]
@@ -138,23 +139,26 @@ def estimate_pose(bearings, target, visible=None, *, gauss_newton: bool = False,
     -------
     PoseResult
     """
+    if backend == "c":
+        blob = target.__dict__.get("_orthopose_pose_blob")
+        if blob is None:
+            blob = _target_blob(target)
+        f = bearings
+        if type(f) is not np.ndarray or f.dtype is not _F64:
+            f = _as_bearings(f)
+        vis = None
+        if visible is not None:
+            if f.ndim < 2:
+                raise ValueError(f"bearings must have shape (..., {len(target.emitters)}, 3), got {f.shape}")
+            vis = _as_visible(visible, f.shape[:-1])
+        try:
+            return PoseResult(*_core.estimate_pose(blob, f, vis, 1 if gauss_newton else 0))
+        except ValueError:  # the binding checks shapes; say it in the caller's terms
+            raise ValueError(f"bearings must have shape (..., {len(target.emitters)}, 3) for target "
+                             f"{target.name!r}, got {f.shape}") from None
     if backend == "numpy":
         return _estimate_pose_np(bearings, target, visible, gauss_newton)
-    if backend != "c":
-        raise ValueError(f"backend must be 'c' or 'numpy', got {backend!r}")
-    blob = _target_blob(target)
-    f = bearings
-    if not (type(f) is np.ndarray and f.dtype == np.float64 and f.flags.c_contiguous):
-        f = _as_bearings(f)
-    n = len(target.emitters)
-    if f.ndim < 2 or f.shape[-1] != 3 or f.shape[-2] != n:
-        raise ValueError(f"bearings must have shape (..., {n}, 3) for target {target.name!r}, got {f.shape}")
-    vis = None
-    if visible is not None:
-        vis = _as_visible(visible, f.shape[:-1])
-    from . import _core
-
-    return PoseResult(*_core.estimate_pose(blob, f, vis, 1 if gauss_newton else 0))
+    raise ValueError(f"backend must be 'c' or 'numpy', got {backend!r}")
 
 
 def _as_bearings(x) -> np.ndarray:

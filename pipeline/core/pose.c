@@ -37,6 +37,12 @@ int op_pose_target_init(op_pose_target *tg, const double *P, int n, const int *i
         for (k = 0; k < 9; ++k) T->R_bc[k] = R_bc[9 * i + k];
         for (k = 0; k < 3; ++k) T->t_bc[k] = t_bc[3 * i + k];
         if (!op_orthogonal_geometry_init(&T->geo, a[i], b[i])) return 0;
+        for (k = 0; k < n; ++k) {
+            const double d0 = P[3 * k] - T->t_bc[0], d1 = P[3 * k + 1] - T->t_bc[1], d2 = P[3 * k + 2] - T->t_bc[2];
+            T->Pc[3 * k] = T->R_bc[0] * d0 + T->R_bc[3] * d1 + T->R_bc[6] * d2;
+            T->Pc[3 * k + 1] = T->R_bc[1] * d0 + T->R_bc[4] * d1 + T->R_bc[7] * d2;
+            T->Pc[3 * k + 2] = T->R_bc[2] * d0 + T->R_bc[5] * d1 + T->R_bc[8] * d2;
+        }
         ++m;
     }
     if (m == 0) return 0;
@@ -96,46 +102,45 @@ static double tri_score(const double *bi, const double *bj, const double *bk)
     return c0 * c0 + c1 * c1 + c2 * c2;
 }
 
-/* Of ns P3P candidates (canonical frame if R_bc given, else body frame) keep the one that best
- * explains the seen emitters other than (ti, tj, tk).  Returns 1 and the body pose if any. */
-static int pick_candidate(const op_pose_target *tg, const double *bn, const unsigned char *seen, int ti, int tj,
+/* Of ns P3P candidates keep the one that best explains the seen emitters other than (ti, tj, tk).
+ * Candidates are in the frame of the points Pf (the triple's canonical frame, or the body frame when
+ * R_bc is NULL); the winner is mapped to the body frame: R = Rc R_bc^T, t = tc - R t_bc.
+ * Returns 1 and the body pose if any candidate is finite. */
+static int pick_candidate(const double *Pf, int n, const double *bn, const unsigned char *seen, int ti, int tj,
                           int tk, const double *Rc, const double *tc, int ns, const double *R_bc,
                           const double *t_bc, double R0[9], double t0[3])
 {
     double best = INFINITY;
-    int s, i, k, r, c, found = 0;
+    int s, i, k, r, c, bs = -1;
     for (s = 0; s < ns; ++s) {
-        double Rb[9], tb[3], X[3], sc = 0.0;
         const double *Rs = Rc + 9 * s, *ts = tc + 3 * s;
-        int ok = 1;
-        if (R_bc) {
-            /* body pose: R = Rc R_bc^T, t = tc - R t_bc */
-            for (r = 0; r < 3; ++r)
-                for (c = 0; c < 3; ++c)
-                    Rb[3 * r + c] = Rs[3 * r] * R_bc[3 * c] + Rs[3 * r + 1] * R_bc[3 * c + 1] +
-                                    Rs[3 * r + 2] * R_bc[3 * c + 2];
-            for (r = 0; r < 3; ++r)
-                tb[r] = ts[r] - (Rb[3 * r] * t_bc[0] + Rb[3 * r + 1] * t_bc[1] + Rb[3 * r + 2] * t_bc[2]);
-        } else {
-            for (k = 0; k < 9; ++k) Rb[k] = Rs[k];
-            for (k = 0; k < 3; ++k) tb[k] = ts[k];
-        }
-        for (k = 0; k < 9; ++k) ok &= isfinite(Rb[k]) != 0;
-        for (k = 0; k < 3; ++k) ok &= isfinite(tb[k]) != 0;
-        if (!ok) continue;
-        for (i = 0; i < tg->n; ++i) {
+        double X[3], sc = 0.0, chk = 0.0;
+        for (k = 0; k < 9; ++k) chk += Rs[k];
+        chk += ts[0] + ts[1] + ts[2];
+        if (!isfinite(chk)) continue; /* a finite sum means every entry is finite */
+        for (i = 0; i < n; ++i) {
             if (!seen[i] || i == ti || i == tj || i == tk) continue;
-            xform(Rb, tb, tg->P + 3 * i, X);
+            xform(Rs, ts, Pf + 3 * i, X);
             sc += chord2(bn + 3 * i, X);
         }
         if (sc < best) {
             best = sc;
-            found = 1;
-            for (k = 0; k < 9; ++k) R0[k] = Rb[k];
-            for (k = 0; k < 3; ++k) t0[k] = tb[k];
+            bs = s;
         }
     }
-    return found;
+    if (bs < 0) return 0;
+    if (R_bc) {
+        const double *Rs = Rc + 9 * bs, *ts = tc + 3 * bs;
+        for (r = 0; r < 3; ++r)
+            for (c = 0; c < 3; ++c)
+                R0[3 * r + c] = Rs[3 * r] * R_bc[3 * c] + Rs[3 * r + 1] * R_bc[3 * c + 1] + Rs[3 * r + 2] * R_bc[3 * c + 2];
+        for (r = 0; r < 3; ++r)
+            t0[r] = ts[r] - (R0[3 * r] * t_bc[0] + R0[3 * r + 1] * t_bc[1] + R0[3 * r + 2] * t_bc[2]);
+    } else {
+        for (k = 0; k < 9; ++k) R0[k] = Rc[9 * bs + k];
+        for (k = 0; k < 3; ++k) t0[k] = tc[3 * bs + k];
+    }
+    return 1;
 }
 
 /* Translation refit for a fixed R: t minimising sum |(I - b b^T)(R P_i + t)|^2 over the seen emitters (the
@@ -417,7 +422,7 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
             f9[6 + k] = bn[3 * T->k + k];
         }
         ns = T->square ? op_p3p_kneip_square(f9, T->a, Rc, tc) : op_p3p_kneip_orthogonal(f9, &T->geo, Rc, tc);
-        if (pick_candidate(tg, bn, seen, T->i, T->j, T->k, Rc, tc, ns, T->R_bc, T->t_bc, R0, t0)) {
+        if (pick_candidate(T->Pc, n, bn, seen, T->i, T->j, T->k, Rc, tc, ns, T->R_bc, T->t_bc, R0, t0)) {
             used = 1;
             ijk[0] = T->i;
             ijk[1] = T->j;
@@ -450,7 +455,7 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
                 P9[3 * a + k] = tg->P[3 * g[a] + k];
             }
         ns = op_p3p_kneip(f9, P9, Rc, tc);
-        if (pick_candidate(tg, bn, seen, g[0], g[1], g[2], Rc, tc, ns, 0, 0, R0, t0)) {
+        if (pick_candidate(tg->P, n, bn, seen, g[0], g[1], g[2], Rc, tc, ns, 0, 0, R0, t0)) {
             used = 1;
             for (k = 0; k < 3; ++k) ijk[k] = g[k];
             *n_candidates = ns;

@@ -52,6 +52,7 @@ typedef struct {
     double R_bc[9];         /* canonical -> body: X_body = R_bc X_canon + t_bc */
     double t_bc[3];
     op_orthogonal_geometry geo;
+    double Pc[3 * OP_POSE_MAX_POINTS]; /* every emitter in this triple's canonical frame */
 } op_pose_triple;
 
 typedef struct {
