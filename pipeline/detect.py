@@ -1,0 +1,561 @@
+"""Bright-spot detection with sub-pixel centroids.
+
+Frames are 8- or 16-bit (any integer or float dtype works), mono ``(H, W)`` or
+colour ``(H, W, 3)`` (channel order as stored, RGB for frames read by
+:mod:`pipeline.sequence`).  Detection runs on the per-pixel channel maximum,
+so a pure-blue emitter is as visible as a white one.
+
+How it stays fast (full-frame search on 1024x1024 in about a millisecond):
+
+1. *Threshold from the frame's own statistics*: background = median and noise
+   = 1.4826 x MAD of a sparse subsample (every 4th row and column); the
+   threshold is ``background + max(k_sigma * noise, min_contrast * full_scale)``.
+2. *Coarse pre-scan*: an exact block maximum over ``cell x cell`` blocks
+   (strided ``np.maximum``, no full-frame labelling).  A block whose maximum
+   is above threshold holds part of a spot; touching hot blocks are grouped
+   (connected components on the tiny block map) into candidate windows.
+   Max-pooling cannot miss a pixel above threshold, so this is exact, not a
+   heuristic.
+3. *Exact work in small windows*: threshold, connected components, size and
+   shape gates, and the centroid: intensity weighted, background (median of
+   the window's border ring) subtracted, over the component grown by ``pad``
+   pixels so the faint wings of the PSF are not cut off (cutting them biases
+   the centroid towards the brightest pixel).  Components cut by a window
+   edge are re-measured in a grown window.
+
+When tracking, :func:`detect` takes ``windows`` (boxes around predicted
+positions, see :func:`windows_around`) and skips steps 1-2 except for the
+threshold, which it then estimates from the windows themselves if no frame
+statistics are given.
+
+Pixels follow OpenCV: the centre of the top-left pixel is (0, 0).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["DetectConfig", "Blobs", "FrameStats", "frame_stats", "detect", "windows_around", "block_max"]
+
+
+@dataclass
+class DetectConfig:
+    """Knobs of the detector (defaults suit the renderer and typical star-tracker-like optics).
+
+    k_sigma: threshold above background in units of the noise.
+    min_contrast: floor of the threshold above background, fraction of full scale.
+    min_area, max_area: gates on the number of pixels above threshold.
+    max_elongation: gate on sqrt(largest / smallest eigenvalue) of the spot's second moments
+        (streaks and merged pairs of spots are rejected).
+    pad: pixels the component is grown by for the centroid.
+    background_kernel: side of the grey opening that estimates the pixelwise background (wider than a spot).
+    body_contrast: a spot on a bright region (sunlit body) must exceed its local background by this fraction.
+    cell: block size of the coarse pre-scan.
+    max_blobs: keep at most this many blobs, the brightest (by flux) first.
+    """
+
+    k_sigma: float = 6.0
+    min_contrast: float = 0.02
+    min_area: int = 2
+    max_area: int = 2500
+    max_elongation: float = 3.0
+    pad: int = 2
+    cell: int = 8
+    max_blobs: int = 64
+    background_kernel: int = 9
+    background_orientations: int = 8
+    body_contrast: float = 0.3
+    min_separation: float = 2.5
+    centroid_sigma: float = 1.5
+    centroid_iterations: int = 8
+    psf_sigma: float = 1.2
+    group_distance: float = 7.0
+    fit_radius: float = 3.0
+
+
+@dataclass
+class Blobs:
+    """Detected spots, brightest first.  ``n`` rows each.
+
+    uv: (n, 2) distorted pixel centroids.  flux: (n,) background-subtracted sum.
+    peak: (n,) peak value above background.  area: (n,) pixels above threshold.
+    elongation: (n,) >= 1.  saturated: (n,) bool.  colour: (n, 3) channel fluxes scaled to
+    max 1 (RGB frames), else None.
+    """
+
+    uv: np.ndarray
+    flux: np.ndarray
+    peak: np.ndarray
+    area: np.ndarray
+    elongation: np.ndarray
+    saturated: np.ndarray
+    colour: np.ndarray | None = None
+    info: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.uv.shape[0])
+
+    @classmethod
+    def empty(cls, colour: bool = False) -> "Blobs":
+        z = np.zeros(0)
+        return cls(np.zeros((0, 2)), z, z.copy(), np.zeros(0, int), z.copy(), np.zeros(0, bool),
+                   np.zeros((0, 3)) if colour else None)
+
+    def take(self, idx) -> "Blobs":
+        idx = np.asarray(idx, dtype=int)
+        return Blobs(self.uv[idx], self.flux[idx], self.peak[idx], self.area[idx], self.elongation[idx],
+                     self.saturated[idx], None if self.colour is None else self.colour[idx], dict(self.info))
+
+
+@dataclass
+class FrameStats:
+    background: float
+    noise: float
+    threshold: float
+    full_scale: float
+
+
+def _full_scale(img: np.ndarray) -> float:
+    if img.dtype == np.uint8:
+        return 255.0
+    if img.dtype == np.uint16:
+        return 65535.0
+    if np.issubdtype(img.dtype, np.integer):
+        return float(np.iinfo(img.dtype).max)
+    return 1.0
+
+
+def _gray(img: np.ndarray) -> np.ndarray:
+    if img.ndim == 2:
+        return img
+    if img.ndim == 3 and img.shape[2] == 1:
+        return img[:, :, 0]
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        g = np.maximum(img[:, :, 0], img[:, :, 1])
+        np.maximum(g, img[:, :, 2], out=g)
+        return g
+    raise ValueError(f"frame must be (H, W) or (H, W, 3), got shape {img.shape}")
+
+
+def frame_stats(gray: np.ndarray, config: DetectConfig | None = None, step: int = 4) -> FrameStats:
+    """Background, noise and threshold of a frame from a sparse subsample (robust: median, MAD)."""
+    cfg = config or DetectConfig()
+    fs = _full_scale(gray)
+    sub = gray[::step, ::step].ravel()
+    if sub.size == 0:
+        sub = gray.ravel()
+    bg = float(np.median(sub))
+    mad = float(np.median(np.abs(sub.astype(np.float32) - bg)))
+    # MAD of quantised data is coarse (an integer): refine with the standard deviation of the
+    # samples near the background (clipped, so spots and bright regions do not count)
+    lim = max(5.0 * 1.4826 * mad, 2.0 if np.issubdtype(gray.dtype, np.integer) else 0.0)
+    near = sub[np.abs(sub.astype(np.float32) - bg) <= lim]
+    noise = float(np.std(near.astype(np.float32))) if near.size > 10 else 1.4826 * mad
+    thr = bg + max(cfg.k_sigma * noise, cfg.min_contrast * fs)
+    return FrameStats(bg, noise, thr, fs)
+
+
+def block_max(gray: np.ndarray, cell: int) -> np.ndarray:
+    """Exact ``cell x cell`` block maximum, shape ``(ceil(H/cell), ceil(W/cell))``."""
+    a = gray[0::cell].copy()
+    for i in range(1, cell):
+        v = gray[i::cell]
+        np.maximum(a[: v.shape[0]], v, out=a[: v.shape[0]])
+    b = a[:, 0::cell].copy()
+    for i in range(1, cell):
+        v = a[:, i::cell]
+        np.maximum(b[:, : v.shape[1]], v, out=b[:, : v.shape[1]])
+    return b
+
+
+def windows_around(uv: np.ndarray, radius: float, shape) -> np.ndarray:
+    """Boxes ``(n, 4)`` = ``x0, y0, x1, y1`` (exclusive end) of half-size ``radius`` around points, clipped."""
+    uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+    uv = uv[np.all(np.isfinite(uv), axis=1)]
+    H, W = shape[:2]
+    r = int(np.ceil(radius))
+    c = np.rint(uv).astype(int)
+    box = np.stack([c[:, 0] - r, c[:, 1] - r, c[:, 0] + r + 1, c[:, 1] + r + 1], axis=1)
+    box[:, [0, 2]] = box[:, [0, 2]].clip(0, W)
+    box[:, [1, 3]] = box[:, [1, 3]].clip(0, H)
+    return box[(box[:, 2] > box[:, 0]) & (box[:, 3] > box[:, 1])]
+
+
+def _merge_boxes(boxes: np.ndarray) -> list[list[int]]:
+    """Union overlapping boxes until none overlap (few boxes: simple loop)."""
+    out = [list(map(int, b)) for b in boxes]
+    merged = True
+    while merged and len(out) > 1:
+        merged = False
+        res: list[list[int]] = []
+        for b in out:
+            for m in res:
+                if b[0] < m[2] and m[0] < b[2] and b[1] < m[3] and m[1] < b[3]:
+                    m[0], m[1], m[2], m[3] = min(m[0], b[0]), min(m[1], b[1]), max(m[2], b[2]), max(m[3], b[3])
+                    merged = True
+                    break
+            else:
+                res.append(b)
+        out = res
+    return out
+
+
+def detect(image: np.ndarray, windows=None, config: DetectConfig | None = None,
+           stats: FrameStats | None = None) -> Blobs:
+    """Bright spots in a frame.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, 3) array, uint8 / uint16 / float.
+    windows : optional (m, 4) boxes ``x0, y0, x1, y1`` (exclusive); search only there.
+        ``None``: full-frame search (coarse pre-scan, then exact windows).
+    config : :class:`DetectConfig`.
+    stats : threshold and background; computed from the frame (or, with windows, from the
+        window pixels) when not given.
+
+    Returns
+    -------
+    :class:`Blobs`, brightest first, at most ``config.max_blobs``.
+    """
+    cfg = config or DetectConfig()
+    img = np.asarray(image)
+    if img.ndim not in (2, 3) or img.shape[0] == 0 or img.shape[1] == 0:
+        raise ValueError(f"frame must be a non-empty (H, W) or (H, W, 3) array, got shape {img.shape}")
+    gray = _gray(img)
+    rgb = img if (img.ndim == 3 and img.shape[2] >= 3) else None
+    H, W = gray.shape
+    if windows is None:
+        st = stats or frame_stats(gray, cfg)
+        coarse = block_max(gray, cfg.cell)
+        hot = (coarse > st.threshold).astype(np.uint8)
+        boxes = _coarse_boxes(hot, cfg.cell, W, H)
+    else:
+        boxes = np.asarray(windows, dtype=int).reshape(-1, 4)
+        if stats is None:
+            st = _window_stats(gray, boxes, cfg)
+        else:
+            st = stats
+        boxes = np.array(_merge_boxes(boxes), dtype=int).reshape(-1, 4)
+    rows = []
+    for b in boxes:
+        rows.extend(_detect_window(gray, rgb, b, st, cfg, W, H))
+    blobs = _to_blobs(rows, rgb is not None)
+    if len(blobs) > 1:
+        blobs = _dedupe(blobs)
+    if len(blobs) > cfg.max_blobs:
+        blobs = blobs.take(np.arange(cfg.max_blobs))
+    blobs.info.update(threshold=st.threshold, background=st.background, noise=st.noise,
+                      windows=int(len(boxes)))
+    return blobs
+
+
+def _coarse_boxes(hot: np.ndarray, cell: int, W: int, H: int) -> np.ndarray:
+    import cv2
+
+    if not hot.any():
+        return np.zeros((0, 4), int)
+    n, _, st, _ = cv2.connectedComponentsWithStats(hot, connectivity=8)
+    x, y, w, h = st[1:, 0], st[1:, 1], st[1:, 2], st[1:, 3]
+    # grow by one cell each side: the spot's faint wings and the background ring
+    boxes = np.stack([(x - 1) * cell, (y - 1) * cell, (x + w + 1) * cell, (y + h + 1) * cell], axis=1)
+    boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(0, W)
+    boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(0, H)
+    return np.array(_merge_boxes(boxes), dtype=int).reshape(-1, 4)
+
+
+def _window_stats(gray, boxes, cfg) -> FrameStats:
+    fs = _full_scale(gray)
+    if len(boxes) == 0:
+        return FrameStats(0.0, 0.0, cfg.min_contrast * fs, fs)
+    ring = []
+    for x0, y0, x1, y1 in boxes:
+        w = gray[y0:y1, x0:x1]
+        ring.append(w[0]), ring.append(w[-1]), ring.append(w[:, 0]), ring.append(w[:, -1])
+    r = np.concatenate(ring).astype(np.float32)
+    bg = float(np.median(r))
+    noise = 1.4826 * float(np.median(np.abs(r - bg)))
+    return FrameStats(bg, noise, bg + max(cfg.k_sigma * noise, cfg.min_contrast * fs), fs)
+
+
+_LINE_KERNELS: dict = {}
+
+
+def _line_kernels(length: int, n: int):
+    key = (length, n)
+    if key not in _LINE_KERNELS:
+        import cv2
+
+        ks = []
+        c = length // 2
+        for q in range(n):
+            a = np.pi * q / n
+            k = np.zeros((length, length), np.uint8)
+            dx, dy = np.cos(a) * c, np.sin(a) * c
+            cv2.line(k, (int(round(c - dx)), int(round(c - dy))), (int(round(c + dx)), int(round(c + dy))), 1, 1)
+            ks.append(k)
+        _LINE_KERNELS[key] = ks
+    return _LINE_KERNELS[key]
+
+
+def background(img: np.ndarray, length: int = 9, orientations: int = 8) -> np.ndarray:
+    """Pixelwise background under compact spots: the maximum over ``orientations`` directions of the grey
+    opening with a line segment of ``length`` pixels.
+
+    A spot (narrower than the segment in every direction) is removed by every line opening; the
+    sunlit body, its straight edges and its corners all contain a segment in some direction and are kept,
+    so an emitter sitting on a body corner is measured against the body, not against the sky.
+    (A square opening would trim the corner off and leave it in the spot.)
+    """
+    import cv2
+
+    f = np.ascontiguousarray(img, dtype=np.float32)
+    if orientations <= 0:
+        return cv2.morphologyEx(f, cv2.MORPH_OPEN, np.ones((length, length), np.uint8),
+                                borderType=cv2.BORDER_REPLICATE)
+    out = None
+    for k in _line_kernels(length, orientations):
+        o = cv2.morphologyEx(f, cv2.MORPH_OPEN, k, borderType=cv2.BORDER_REPLICATE)
+        out = o if out is None else np.maximum(out, o, out=out)
+    return out
+
+
+def _detect_window(gray, rgb, box, st: FrameStats, cfg: DetectConfig, W: int, H: int, depth: int = 0):
+    import cv2
+
+    x0, y0, x1, y1 = (int(v) for v in box)
+    win = gray[y0:y1, x0:x1]
+    if win.size == 0 or not (win > st.threshold).any():
+        return []
+    wf = win.astype(np.float32)
+    h, w = win.shape
+    # pixelwise background: grey opening with a kernel wider than a spot (removes spots, keeps the
+    # sunlit body and the sky), so spots on the body are measured against the body, not the sky
+    kk = cfg.background_kernel
+    kernel = np.ones((kk, kk), np.uint8)
+    bgimg = background(wf, kk, cfg.background_orientations)
+    resid = wf - bgimg
+    thr = max(cfg.k_sigma * st.noise, cfg.min_contrast * st.full_scale)
+    binary = (resid > thr) & (resid > cfg.body_contrast * bgimg)
+    if not binary.any():
+        return []
+    # the opening of noise sits below the mean: remove that pedestal
+    quiet = ~cv2.dilate(binary.view(np.uint8), kernel).astype(bool)
+    if quiet.sum() >= 8:
+        resid -= float(np.median(resid[quiet]))
+    n, lab, cst, _ = cv2.connectedComponentsWithStats(binary.view(np.uint8), connectivity=8)
+    # spot peaks: 3x3 local maxima of the residual inside the components, brightest first,
+    # none closer than min_separation to a brighter one
+    mx3 = cv2.dilate(resid, np.ones((3, 3), np.uint8))
+    py_, px_ = np.nonzero(binary & (resid >= mx3))
+    if py_.size == 0:
+        return []
+    order = np.argsort(-resid[py_, px_])
+    py_, px_ = py_[order], px_[order]
+    keep = []
+    sep2 = cfg.min_separation ** 2
+    for yy, xx in zip(py_, px_):
+        if all((yy - y2) ** 2 + (xx - x2) ** 2 >= sep2 for y2, x2 in keep):
+            keep.append((int(yy), int(xx)))
+    out = []
+    sw = cfg.centroid_sigma
+    R = int(np.ceil(3 * sw))
+    inv2 = 1.0 / (2 * sw * sw)
+    fitted: dict = {}
+    for yy, xx in keep:
+        k = lab[yy, xx]
+        cx, cy, cw, ch, area = (int(v) for v in cst[k])
+        # a spot too close to an interior window edge: measure it again in a window centred on it
+        near = ((xx < R + 1 and x0 > 0) or (yy < R + 1 and y0 > 0) or
+                (xx >= w - R - 1 and x1 < W) or (yy >= h - R - 1 and y1 < H))
+        if near and depth == 0:
+            g = R + kk + 2
+            nb = (max(x0 + xx - g, 0), max(y0 + yy - g, 0), min(x0 + xx + g + 1, W), min(y0 + yy + g + 1, H))
+            for row in _detect_window(gray, rgb, nb, st, cfg, W, H, depth=1):
+                if abs(row[0] - (x0 + xx)) <= 1.5 and abs(row[1] - (y0 + yy)) <= 1.5:
+                    out.append(tuple(row) + ("done",))
+                    break
+            continue
+        if area < cfg.min_area or area > cfg.max_area:
+            continue
+        ax0, ay0 = max(xx - R, 0), max(yy - R, 0)
+        ax1, ay1 = min(xx + R + 1, w), min(yy + R + 1, h)
+        wgt = resid[ay0:ay1, ax0:ax1].astype(np.float64)
+        np.maximum(wgt, 0.0, out=wgt)
+        flux = float(wgt.sum())
+        if flux <= 0:
+            continue
+        xs = np.arange(ax0, ax1, dtype=np.float64)
+        ys = np.arange(ay0, ay1, dtype=np.float64)
+        # Gaussian-windowed centroid (iterated): unbiased for a symmetric spot, and blind to
+        # whatever lies a few pixels away (body edges and corners, a neighbouring spot)
+        mx, my = float(xx), float(yy)
+        if (yy, xx) in fitted:
+            mx, my = (float(v) for v in fitted[(yy, xx)])
+        for _ in range(cfg.centroid_iterations if (yy, xx) not in fitted else 1):
+            gx = np.exp(-((xs - mx) ** 2) * inv2)
+            gy = np.exp(-((ys - my) ** 2) * inv2)
+            ww = wgt * gy[:, None] * gx[None, :]
+            s = ww.sum()
+            if s <= 0:
+                break
+            nmx = float(ww.sum(axis=0) @ xs) / s
+            nmy = float(ww.sum(axis=1) @ ys) / s
+            # the windowed centroid of a Gaussian spot of width psf_sigma moves only a fraction
+            # sw^2 / (sw^2 + psf^2) of the way per step: over-relax so it converges in a few
+            f = 1.0 + 0.8 * cfg.psf_sigma ** 2 / sw ** 2
+            nmx, nmy = mx + f * (nmx - mx), my + f * (nmy - my)
+            done = abs(nmx - mx) < 1e-4 and abs(nmy - my) < 1e-4
+            if (yy, xx) in fitted:
+                break  # keep the joint fit; the pass above only measured shape
+            mx, my = min(max(nmx, ax0), ax1 - 1), min(max(nmy, ay0), ay1 - 1)
+            if done:
+                break
+        px, py = ww.sum(axis=0), ww.sum(axis=1)
+        dx, dy = xs - mx, ys - my
+        sxx = float(px @ (dx * dx)) / s
+        syy = float(py @ (dy * dy)) / s
+        sxy = float(dy @ ww @ dx) / s
+        tr, det = sxx + syy, sxx * syy - sxy * sxy
+        disc = max(tr * tr / 4 - det, 0.0) ** 0.5
+        l1, l2 = tr / 2 + disc, max(tr / 2 - disc, 1e-12)
+        elong = (l1 / l2) ** 0.5
+        if area >= 6 and elong > cfg.max_elongation:
+            continue
+        peak_raw = float(wf[yy, xx])
+        colour = None
+        if rgb is not None:
+            cwin = rgb[y0 + ay0:y0 + ay1, x0 + ax0:x0 + ax1, :3].astype(np.float32)
+            big = rgb[y0:y1, x0:x1, :3].astype(np.float32)
+            cbg = np.stack([background(np.ascontiguousarray(big[..., c]), kk, cfg.background_orientations)
+                            [ay0:ay1, ax0:ax1] for c in range(3)], axis=-1)
+            c = np.maximum(((cwin - cbg) * (ww / max(ww.max(), 1e-12))[..., None]).sum(axis=(0, 1)), 0.0)
+            c = c.astype(np.float64)
+            colour = c / c.max() if c.max() > 0 else np.ones(3)
+        out.append([x0 + mx, y0 + my, flux, float(resid[yy, xx]), area, elong, peak_raw >= st.full_scale, colour])
+    out = [list(r) for r in out]
+    if cfg.fit_radius > 0 and out:
+        _refine(wf, out, x0, y0, cfg)  # skips rows a re-centred window has refined already
+    return [tuple(r[:8]) for r in out]
+
+
+def _refine(wf, rows, x0, y0, cfg):
+    """Final positions: a joint Gaussian + plane fit on the raw pixels, per group of spots closer than
+    ``group_distance`` (a lone spot is a group of one).  Saturated spots keep the windowed centroid
+    (a clipped top is not a Gaussian)."""
+    uv = np.array([[r[0] - x0, r[1] - y0] for r in rows])
+    n = len(rows)
+    if n > 1:
+        dd = np.linalg.norm(uv[:, None] - uv[None], axis=-1)
+        np.fill_diagonal(dd, np.inf)
+        close = dd < cfg.group_distance
+    else:
+        close = np.zeros((1, 1), bool)
+    seen: set = set()
+    for i in range(n):
+        if i in seen:
+            continue
+        grp, todo = [], [i]
+        while todo:
+            q = todo.pop()
+            if q in seen:
+                continue
+            seen.add(q)
+            grp.append(q)
+            todo.extend(np.flatnonzero(close[q]).tolist())
+        if any(rows[q][6] or len(rows[q]) > 8 for q in grp) or len(grp) > 4:
+            continue
+        pos = _fit_gaussians(wf, uv[grp], [rows[q][3] for q in grp], cfg.psf_sigma, cfg.fit_radius)
+        if pos is not None:
+            for q, p in zip(grp, pos):
+                rows[q][0], rows[q][1] = x0 + p[0], y0 + p[1]
+
+
+def _fit_gaussians(img, uv0, amp0, sigma0, R, iters: int = 8, plane: bool = True):
+    """Joint least-squares fit of k Gaussian spots (shared width) plus a background plane to ``img``.
+
+    uv0 (k, 2) start positions (x, y) in window pixels; pixels farther than R from every start
+    position are left out.  The plane (offset and two slopes) absorbs a sunlit body behind or beside
+    the spot far better than any background subtracted beforehand.  Returns (k, 2) or None if the
+    fit fails or wanders more than 1.5 px.
+    """
+    h, w = img.shape
+    k = len(uv0)
+    x0 = int(max(np.floor(uv0[:, 0].min()) - R, 0))
+    x1 = int(min(np.ceil(uv0[:, 0].max()) + R + 1, w))
+    y0 = int(max(np.floor(uv0[:, 1].min()) - R, 0))
+    y1 = int(min(np.ceil(uv0[:, 1].max()) + R + 1, h))
+    Y, X = np.mgrid[y0:y1, x0:x1]
+    X = X.ravel().astype(float)
+    Y = Y.ravel().astype(float)
+    z = img[y0:y1, x0:x1].ravel().astype(float)
+    near = ((X[:, None] - uv0[None, :, 0]) ** 2 + (Y[:, None] - uv0[None, :, 1]) ** 2).min(axis=1) <= R * R + 0.5
+    X, Y, z = X[near], Y[near], z[near]
+    npar = 3 * k + (4 if plane else 2)
+    if z.size < npar + 3:
+        return None
+    xc, yc = float(uv0[:, 0].mean()), float(uv0[:, 1].mean())
+    u = uv0[:, 0].astype(float).copy()
+    v = uv0[:, 1].astype(float).copy()
+    A = np.maximum(np.asarray(amp0, float), 1e-6)
+    s = float(sigma0)
+    bg = np.zeros(3)
+    J = np.empty((z.size, npar))
+    J[:, 3 * k + 1] = 1.0
+    if plane:
+        J[:, 3 * k + 2] = X - xc
+        J[:, 3 * k + 3] = Y - yc
+    for _ in range(iters):
+        dx = X[:, None] - u[None]
+        dy = Y[:, None] - v[None]
+        r2 = dx * dx + dy * dy
+        g = np.exp(-r2 / (2 * s * s))  # (P, k)
+        model = g @ A + bg[0] + (bg[1] * (X - xc) + bg[2] * (Y - yc) if plane else 0.0)
+        res = z - model
+        Ag = g * A[None]
+        J[:, 0:k] = g
+        J[:, k:2 * k] = Ag * dx / (s * s)
+        J[:, 2 * k:3 * k] = Ag * dy / (s * s)
+        J[:, 3 * k] = (Ag * r2).sum(axis=1) / (s ** 3)
+        JtJ = J.T @ J
+        try:
+            step = np.linalg.solve(JtJ + 1e-9 * np.eye(npar) * np.trace(JtJ), J.T @ res)
+        except np.linalg.LinAlgError:
+            return None
+        A = np.maximum(A + step[0:k], 1e-6)
+        du, dv = np.clip(step[k:2 * k], -1, 1), np.clip(step[2 * k:3 * k], -1, 1)
+        u += du
+        v += dv
+        s = float(np.clip(s + step[3 * k], 0.4, 4.0))
+        bg[0] += step[3 * k + 1]
+        if plane:
+            bg[1:] += step[3 * k + 2:3 * k + 4]
+        if np.max(np.abs(np.concatenate([du, dv]))) < 1e-4:
+            break
+    out = np.stack([u, v], axis=1)
+    if not np.all(np.isfinite(out)) or np.any(np.abs(out - uv0) > 1.5):
+        return None
+    return out
+
+
+def _to_blobs(rows, colour: bool) -> Blobs:
+    if not rows:
+        return Blobs.empty(colour)
+    rows.sort(key=lambda r: -r[2])
+    uv = np.array([[r[0], r[1]] for r in rows], dtype=float)
+    return Blobs(uv, np.array([r[2] for r in rows]), np.array([r[3] for r in rows]),
+                 np.array([r[4] for r in rows], dtype=int), np.array([r[5] for r in rows]),
+                 np.array([r[6] for r in rows], dtype=bool),
+                 np.array([r[7] for r in rows], dtype=float) if colour else None)
+
+
+def _dedupe(blobs: Blobs, tol: float = 0.75) -> Blobs:
+    """Drop repeats (a spot found from two overlapping windows); keeps the brighter."""
+    d = np.linalg.norm(blobs.uv[:, None] - blobs.uv[None], axis=-1)
+    keep = np.ones(len(blobs), bool)
+    for i in range(len(blobs)):
+        if keep[i]:
+            dup = (d[i] < tol) & keep
+            dup[: i + 1] = False
+            keep[dup] = False
+    return blobs if keep.all() else blobs.take(np.flatnonzero(keep))

@@ -1,0 +1,430 @@
+"""Which blob is which emitter.
+
+Three ways, tried in this order by :mod:`pipeline.track`:
+
+1. **Prediction** (:func:`associate`): while tracking, project the target at the
+   predicted pose and take, for every emitter, the nearest unclaimed blob within
+   a gate.
+2. **Identity codes** (:func:`code_compatibility`): a blob whose colour does not
+   match an emitter's colour cannot be that emitter; an emitter whose blink
+   pattern is off in this frame (bit ``pattern[frame % len(pattern)]``) cannot
+   be seen at all.  When the codes alone pair every blob with exactly one
+   emitter, that is the labelling; otherwise they prune the geometric search.
+3. **Geometric search** (:func:`search`): every ordered triple of blobs against
+   every right-angle triple of the target, solved in one batched call of the
+   tailored P3P per distinct leg pair ``(a, b)`` (the canonical solution depends
+   only on the legs; each target triple with those legs is then one matrix
+   product away).  Each candidate pose is verified by projecting every emitter
+   and counting the blobs it explains (inliers, one blob per emitter); the
+   winner has the most inliers, then the fewest emitters that should be visible
+   but are not explained, then the lowest reprojection error.
+
+Bounding the search: only the ``max_search_blobs`` brightest blobs (default 10)
+enter the triples, in stages (first the 6 brightest, then all 10): with ``m``
+blobs there are ``m (m-1) (m-2)`` ordered triples (720 for 10), times 24
+oriented target triples (3U, 1U) times up to 4 P3P roots, so the worst case is
+about 70 000 hypotheses, verified in vectorised NumPy in tens of ms.  A stage
+stops the search when its winner explains every emitter it predicts visible.
+Blobs beyond the cap still count as inliers during verification.
+
+Symmetric targets without identity codes (the plain 1U and 3U presets: 8
+identical vertex emitters on a box) are labelled only up to the body's
+symmetry; :class:`Labelling` then has ``ambiguous=True`` and, when a prior pose
+is given, the hypothesis nearest to it is chosen.
+"""
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Camera
+from .target import Target
+
+__all__ = ["LabelConfig", "Labelling", "associate", "code_compatibility", "expected_visible", "search",
+           "label_by_codes"]
+
+
+@dataclass
+class LabelConfig:
+    """gate_px: an emitter's reprojection explains a blob within this distance (pixels).
+    max_search_blobs: the geometric search uses at most the brightest N blobs in its triples.
+    stages: blob counts of the search stages (each capped by max_search_blobs).
+    min_inliers: a labelling needs at least this many emitters (4: one more than P3P).
+    colour_tol: largest distance between a blob's and an emitter's normalised colour (0..~1.4).
+    """
+
+    gate_px: float = 2.5
+    max_search_blobs: int = 10
+    stages: tuple = (6, 10)
+    min_inliers: int = 4
+    colour_tol: float = 0.35
+
+
+@dataclass
+class Labelling:
+    """blob_of: (N_emitters,) blob index per emitter, -1 if not seen.
+
+    R, t: pose of the winning hypothesis (None when no labelling was found).
+    inliers: emitters labelled.  missing: emitters predicted visible but unexplained.
+    rms_px: reprojection RMS of the labelled emitters (approximate: pinhole scale).
+    hypotheses: number of pose hypotheses verified.  method: "track", "codes", "search" or "none".
+    ambiguous: another hypothesis with different labels scored the same (symmetric target).
+    """
+
+    blob_of: np.ndarray
+    R: np.ndarray | None = None
+    t: np.ndarray | None = None
+    inliers: int = 0
+    missing: int = 0
+    rms_px: float = float("nan")
+    hypotheses: int = 0
+    method: str = "none"
+    ambiguous: bool = False
+
+    @property
+    def ok(self) -> bool:
+        return self.R is not None
+
+    @property
+    def ids(self):
+        return np.flatnonzero(self.blob_of >= 0)
+
+
+# ------------------------------------------------------------------ codes
+
+def _norm_colour(c) -> np.ndarray:
+    c = np.maximum(np.asarray(c, dtype=float), 0.0)
+    s = np.linalg.norm(c, axis=-1, keepdims=True)
+    return np.where(s > 0, c / np.where(s > 0, s, 1), 1 / np.sqrt(3))
+
+
+def blink_on(target: Target, frame_index: int | None) -> np.ndarray:
+    """(N,) bool: emitter is lit in this frame (no blink pattern or no frame index: True)."""
+    on = np.ones(len(target), bool)
+    if frame_index is None:
+        return on
+    for n, e in enumerate(target.emitters):
+        if e.blink:
+            on[n] = e.blink[int(frame_index) % len(e.blink)] == "1"
+    return on
+
+
+def code_compatibility(target: Target, colours: np.ndarray | None, n_blobs: int,
+                       frame_index: int | None = None, colour_tol: float = 0.35) -> np.ndarray:
+    """(n_blobs, N) bool: blob could be emitter, by colour and blink codes (all True without codes)."""
+    comp = np.ones((n_blobs, len(target)), bool)
+    comp &= blink_on(target, frame_index)[None, :]
+    if colours is not None and n_blobs:
+        ecol = [e.colour for e in target.emitters]
+        has = np.array([c is not None for c in ecol])
+        if has.any():
+            E = _norm_colour(np.array([c if c is not None else (1, 1, 1) for c in ecol]))
+            B = _norm_colour(colours)
+            d = np.linalg.norm(B[:, None, :] - E[None, :, :], axis=-1)
+            comp &= (d <= colour_tol) | ~has[None, :]
+    return comp
+
+
+def label_by_codes(comp: np.ndarray) -> np.ndarray | None:
+    """Labels straight from the codes when they are unambiguous: every blob fits exactly one
+    emitter and no emitter gets two blobs.  Returns blob_of (N,) or None."""
+    if comp.size == 0 or comp.all():
+        return None
+    nb, N = comp.shape
+    blob_of = np.full(N, -1)
+    for b in range(nb):
+        cand = np.flatnonzero(comp[b])
+        if len(cand) != 1:
+            return None
+        if blob_of[cand[0]] >= 0:
+            return None
+        blob_of[cand[0]] = b
+    # an emitter's code must also be unique among the emitters for a blob to identify it
+    if np.any(comp.sum(axis=1) != 1):
+        return None
+    return blob_of
+
+
+# ------------------------------------------------------------------ visibility
+
+def expected_visible(target: Target, R: np.ndarray, t: np.ndarray, camera: Camera | None = None,
+                     frame_index: int | None = None) -> np.ndarray:
+    """(..., N) bool: emitter in front of the camera, inside its emission cone, not hidden by the body box,
+    lit (blink) and, with a camera, inside the image."""
+    R = np.asarray(R, float)
+    t = np.asarray(t, float)
+    P = target.positions
+    Xc = np.einsum("...ij,nj->...ni", R, P) + t[..., None, :]
+    vis = Xc[..., 2] > 1e-9
+    C = -np.einsum("...ji,...j->...i", R, t)  # camera centre in the body frame
+    to_cam = C[..., None, :] - P  # (..., N, 3)
+    dist = np.linalg.norm(to_cam, axis=-1)
+    d = to_cam / np.maximum(dist, 1e-12)[..., None]
+    for n, e in enumerate(target.emitters):
+        if e.normal is not None and e.half_angle_deg is not None:
+            vis[..., n] &= d[..., n, :] @ np.asarray(e.normal) >= np.cos(np.radians(e.half_angle_deg))
+    if target.box is not None and np.all(target.box > 0):
+        h = np.asarray(target.box) / 2
+        # segment from the emitter (nudged 1 mm towards the camera) to the camera: does it cross the box?
+        start = P + d * 1e-3
+        seg = C[..., None, :] - start
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / seg
+            t1 = (-h - start) * inv
+            t2 = (h - start) * inv
+        tmin = np.nanmax(np.minimum(t1, t2), axis=-1)
+        tmax = np.nanmin(np.maximum(t1, t2), axis=-1)
+        inside0 = np.all(np.abs(start) < h, axis=-1)
+        hit = ((tmax >= np.maximum(tmin, 0)) & (tmin <= 1)) | inside0
+        vis &= ~hit
+    vis &= blink_on(target, frame_index)
+    if camera is not None:
+        uv = camera.project(Xc)
+        vis &= (uv[..., 0] >= -0.5) & (uv[..., 0] <= camera.width - 0.5) & \
+               (uv[..., 1] >= -0.5) & (uv[..., 1] <= camera.height - 0.5)
+    return vis
+
+
+# ------------------------------------------------------------------ prediction
+
+def associate(target: Target, camera: Camera, uv: np.ndarray, R, t, gate_px: float,
+              comp: np.ndarray | None = None, frame_index: int | None = None) -> np.ndarray:
+    """blob_of (N,): for each emitter predicted visible at pose (R, t), the nearest blob within gate_px,
+    each blob used once (closest pairs first)."""
+    N = len(target)
+    blob_of = np.full(N, -1)
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    if len(uv) == 0:
+        return blob_of
+    Xc = np.asarray(R) @ target.positions.T + np.asarray(t).reshape(3, 1)
+    pred = camera.project(Xc.T)
+    vis = expected_visible(target, R, t, None, frame_index)
+    d = np.linalg.norm(pred[:, None, :] - uv[None, :, :], axis=-1)
+    d[~vis] = np.inf
+    if comp is not None:
+        d[~comp.T] = np.inf
+    d[~np.isfinite(d)] = np.inf
+    order = np.argsort(d, axis=None)
+    used = np.zeros(len(uv), bool)
+    for flat in order:
+        e, b = divmod(int(flat), len(uv))
+        if d[e, b] > gate_px:
+            break
+        if blob_of[e] < 0 and not used[b]:
+            blob_of[e] = b
+            used[b] = True
+    return blob_of
+
+
+# ------------------------------------------------------------------ geometric search
+
+_PERM_CACHE: dict[int, np.ndarray] = {}
+_TRIPLE_CACHE: dict[int, tuple] = {}
+
+
+def _perms(m: int) -> np.ndarray:
+    if m not in _PERM_CACHE:
+        _PERM_CACHE[m] = np.array(list(itertools.permutations(range(m), 3)), dtype=int).reshape(-1, 3)
+    return _PERM_CACHE[m]
+
+
+def _oriented_triples(target: Target):
+    """Target right-angle triples oriented so the first leg is the shorter (a <= b), grouped by (a, b).
+
+    Returns a list of ``(a, b, idx (G,3), R_canon_body (G,3,3), t_body_canon (G,3))``.
+    An ordered blob triple solved with legs (a, b) covers both orientations of every corner.
+    """
+    key = id(target)
+    hit = _TRIPLE_CACHE.get(key)
+    if hit is not None and hit[0] is target:
+        return hit[1]
+    P = target.positions
+    groups: dict = {}
+    for tr in target.triples:
+        i, j, k, a, b = tr.i, tr.j, tr.k, tr.a, tr.b
+        if a > b * (1 + 1e-12):
+            i, k, a, b = k, i, b, a
+        ex = (P[j] - P[i]) / a
+        ey = (P[k] - P[j]) / b
+        ey = ey - ex * (ex @ ey)
+        ey /= np.linalg.norm(ey)
+        Rbc = np.column_stack([ex, ey, np.cross(ex, ey)])
+        g = groups.setdefault((round(a, 12), round(b, 12)), [])
+        g.append(((i, j, k), Rbc, P[i].copy()))
+    out = []
+    for (a, b), items in groups.items():
+        idx = np.array([it[0] for it in items], dtype=int)
+        Rcb = np.array([it[1].T for it in items])  # canonical <- body rotation
+        tbc = np.array([it[2] for it in items])
+        out.append((a, b, idx, Rcb, tbc))
+    _TRIPLE_CACHE[key] = (target, out)
+    return out
+
+
+def _p3p(bearings: np.ndarray, a: float, b: float):
+    """Batched tailored P3P; falls back on OpenCV (slow, a loop) until pipeline.p3p exists."""
+    try:
+        from . import p3p
+    except ImportError:
+        p3p = None
+    if p3p is not None:
+        square = abs(a - b) <= 1e-12 * max(a, b)
+        for backend in ("c", "numpy"):  # the NumPy reference while the C core is being rebuilt
+            try:
+                if square:
+                    return p3p.kneip_square(bearings, a, backend=backend)
+                return p3p.kneip_orthogonal(bearings, a, b, backend=backend)
+            except AttributeError:
+                continue
+    import cv2
+
+    T = bearings.shape[0]
+    R = np.full((T, 4, 3, 3), np.nan)
+    t = np.full((T, 4, 3), np.nan)
+    n = np.zeros(T, int)
+    obj = np.array([[0, 0, 0], [a, 0, 0], [a, b, 0]], float)
+    for q in range(T):
+        img = bearings[q, :, :2] / bearings[q, :, 2:3]
+        ok, rv, tv = cv2.solveP3P(obj, img, np.eye(3), None, flags=cv2.SOLVEPNP_AP3P)
+        for s, (r_, t_) in enumerate(zip(rv, tv)):
+            R[q, s] = cv2.Rodrigues(r_)[0]
+            t[q, s] = t_.ravel()
+        n[q] = len(rv)
+    return R, t, n
+
+
+def search(target: Target, camera: Camera, uv: np.ndarray, bearings: np.ndarray,
+           config: LabelConfig | None = None, comp: np.ndarray | None = None,
+           frame_index: int | None = None, prior=None) -> Labelling:
+    """Geometric labelling by exhaustive triple search (see the module docstring).
+
+    uv: (n, 2) blob pixels, brightest first; bearings: (n, 3) their unit bearings.
+    comp: optional (n, N) code compatibility.  prior: optional (R, t) to break symmetric ties.
+    """
+    cfg = config or LabelConfig()
+    N = len(target)
+    n = len(uv)
+    none = Labelling(np.full(N, -1))
+    if n < 3:
+        return none
+    if comp is None:
+        comp = np.ones((n, N), bool)
+    f = 0.5 * (camera.fx + camera.fy)
+    gate = cfg.gate_px / f
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xy_all = bearings[:, :2] / bearings[:, 2:3]
+    xy_all = np.where(np.isfinite(xy_all), xy_all, 1e6)
+    P = target.positions
+    best = None
+    total = 0
+    tried = 0
+    for stage in cfg.stages:
+        m = min(stage, cfg.max_search_blobs, n)
+        if m < 3 or m <= tried:
+            continue
+        res = _search_stage(target, camera, P, xy_all, bearings, comp, m, tried, gate, frame_index, cfg)
+        tried = m
+        if res is None:
+            continue
+        total += res["hypotheses"]
+        if best is None or res["key"] > best["key"]:
+            best = res
+        if best["inliers"] >= cfg.min_inliers and best["missing"] == 0:
+            break
+    if best is None or best["inliers"] < cfg.min_inliers:
+        out = Labelling(np.full(N, -1), hypotheses=total)
+        return out
+    # ambiguity: equally good hypotheses with other labels (symmetric targets)
+    R, t, blob_of = best["R"], best["t"], best["blob_of"]
+    amb = best["ties"]
+    if amb and prior is not None and best["tie_R"] is not None:
+        R0 = np.asarray(prior[0])
+        ang = [np.arccos(np.clip((np.trace(R0.T @ Ri) - 1) / 2, -1, 1)) for Ri in best["tie_R"]]
+        k = int(np.argmin(ang))
+        R, t, blob_of = best["tie_R"][k], best["tie_t"][k], best["tie_blob_of"][k]
+    return Labelling(blob_of, R, t, int(best["inliers"]), int(best["missing"]), float(best["rms"] * f),
+                     total, "search", bool(amb))
+
+
+def _search_stage(target, camera, P, xy_all, bearings, comp, m, skip_below, gate, frame_index, cfg):
+    N = P.shape[0]
+    perms = _perms(m)
+    if skip_below >= 3:  # only triples that use at least one blob new in this stage
+        perms = perms[perms.max(axis=1) >= skip_below]
+    Rs, ts, trip_b, trip_e = [], [], [], []
+    for a, b, idx, Rcb, tbc in _oriented_triples(target):
+        # code compatibility of (blob triple, target triple): (T, G)
+        ok = comp[perms[:, 0]][:, idx[:, 0]] & comp[perms[:, 1]][:, idx[:, 1]] & comp[perms[:, 2]][:, idx[:, 2]]
+        rows = np.flatnonzero(ok.any(axis=1))
+        if rows.size == 0:
+            continue
+        Rc, tc, _ = _p3p(bearings[perms[rows]], a, b)  # (T,4,3,3), (T,4,3)
+        good = np.isfinite(tc[..., 2]) & (tc[..., 2] > 0)  # (T,4)
+        # body pose per (T, 4, G): R = Rc @ Rcb_g ; t = tc - R @ t_bc_g
+        T_, S, G = len(rows), 4, len(idx)
+        sel = good[:, :, None] & ok[rows][:, None, :]
+        if not sel.any():
+            continue
+        qi, si, gi = np.nonzero(sel)
+        Rh = Rc[qi, si] @ Rcb[gi]
+        th = tc[qi, si] - np.einsum("hij,hj->hi", Rh, tbc[gi])
+        Rs.append(Rh), ts.append(th)
+        trip_b.append(perms[rows[qi]]), trip_e.append(idx[gi])
+    if not Rs:
+        return None
+    Rh = np.concatenate(Rs)
+    th = np.concatenate(ts)
+    H = len(Rh)
+    Xc = np.einsum("hij,nj->hni", Rh, P) + th[:, None, :]
+    front = Xc[..., 2] > 1e-9
+    with np.errstate(divide="ignore", invalid="ignore"):
+        proj = Xc[..., :2] / Xc[..., 2:3]
+    proj = np.where(front[..., None], proj, 1e6)
+    nb = xy_all.shape[0]
+    d2 = ((proj[:, :, None, :] - xy_all[None, None, :, :]) ** 2).sum(-1)  # (H, N, nb)
+    d2 = np.where(comp.T[None], d2, np.inf)
+    j = np.argmin(d2, axis=2)
+    dmin = np.take_along_axis(d2, j[..., None], axis=2)[..., 0]
+    matched = dmin < gate * gate
+    tag = np.where(matched, j, -1 - np.arange(N)[None, :])
+    srt = np.sort(tag, axis=1)
+    dup = ((srt[:, 1:] == srt[:, :-1]) & (srt[:, 1:] >= 0)).sum(axis=1)
+    inl = matched.sum(axis=1) - dup
+    vis = expected_visible(target, Rh, th, None, frame_index)
+    missing = (vis & ~matched).sum(axis=1)
+    with np.errstate(invalid="ignore"):
+        rms = np.sqrt(np.where(matched, dmin, 0).sum(axis=1) / np.maximum(matched.sum(axis=1), 1))
+    # lexicographic key: inliers, then fewer missing, then lower rms
+    key = inl * 1e6 - missing * 1e3 - np.minimum(rms / gate, 0.999) * 1e2
+    h = int(np.argmax(key))
+    blob_of = _unique_labels(j[h], matched[h], dmin[h])
+    # ties: same inliers and missing, rms within 1.5x, and a different labelling
+    tie = np.flatnonzero((inl == inl[h]) & (missing == missing[h]) & (rms <= 1.5 * rms[h] + 0.05 * gate))
+    tie_R, tie_t, tie_bo = [], [], []
+    seen = {tuple(blob_of)}
+    for q in tie[:200]:
+        bo = _unique_labels(j[q], matched[q], dmin[q])
+        tb = tuple(bo)
+        if tb not in seen:
+            seen.add(tb)
+            tie_R.append(Rh[q]), tie_t.append(th[q]), tie_bo.append(bo)
+    ties = len(tie_R) > 0
+    if ties:
+        tie_R.insert(0, Rh[h]), tie_t.insert(0, th[h]), tie_bo.insert(0, blob_of)
+    return dict(key=float(key[h]), R=Rh[h], t=th[h], blob_of=blob_of, inliers=int(inl[h]),
+                missing=int(missing[h]), rms=float(rms[h]), hypotheses=H, ties=ties,
+                tie_R=tie_R or None, tie_t=tie_t, tie_blob_of=tie_bo)
+
+
+def _unique_labels(j, matched, dmin) -> np.ndarray:
+    """Emitter -> blob with each blob kept by its closest emitter only."""
+    N = len(j)
+    blob_of = np.full(N, -1)
+    for e in np.argsort(np.where(matched, dmin, np.inf)):
+        if not matched[e]:
+            break
+        if j[e] not in blob_of:
+            blob_of[e] = j[e]
+    return blob_of
