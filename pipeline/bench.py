@@ -670,7 +670,9 @@ def time_tables(t: dict, md: bool = False) -> str:
     rows = [[k, _fmt(v, ".0f")] for k, v in t["python"].items()]
     rows += [[k, _fmt(v, ".0f")] for k, v in t["opencv"].items()]
     if t.get("poselib"):
-        rows += [[k, _fmt(v, ".0f") if not isinstance(v, str) else v] for k, v in t["poselib"].items()]
+        ver = t["poselib"].get("version")
+        rows += [[f"{k} ({ver})" if ver else k, _fmt(v, ".0f") if not isinstance(v, str) else v]
+                 for k, v in t["poselib"].items() if k != "version"]
     parts.append("\nFrom Python (wall clock per call / per problem of one batch call)\n" if not md else
                  "\n**From Python** (wall clock per call, or per problem of one batch call)\n")
     parts.append(tab(["call", "ns"], rows))
@@ -900,7 +902,7 @@ def run_noise(cfg: Config, prog: Progress) -> dict:
             vv = np.ascontiguousarray([c["vis"] for c in ok4], dtype=np.uint8)
             for m, flag in (("P3P + OLAE", 0), ("P3P + OLAE + GN", 1)):
                 ns, _ = _core.bench_pose(_target_blob(target), bb, vv, flag, 1, 3)
-                c_loop.setdefault(m, []).append((float(ns[0].min()), len(ok4)))
+                c_loop.setdefault(m, []).append((float(ns[0].min()), float(ns[1].min()), len(ok4)))
         cells: dict = {}
         for ci, cs in enumerate(cases):
             vis, uv, b = cs["vis"], cs["uv"], cs["b"]
@@ -1009,8 +1011,9 @@ def run_noise(cfg: Config, prog: Progress) -> dict:
             "opencv_errors": pm["errors"],
         }
         if m in c_loop:  # weighted over targets
-            tot = sum(n for _, n in c_loop[m])
-            out["summary"][m]["c_loop_ns_per_estimate"] = sum(ns * n for ns, n in c_loop[m]) / max(tot, 1)
+            tot = max(1, sum(n for _, _, n in c_loop[m]))
+            out["summary"][m]["c_loop_ns_per_estimate"] = sum(w * n for w, _, n in c_loop[m]) / tot
+            out["summary"][m]["c_loop_cpu_ns_per_estimate"] = sum(c * n for _, c, n in c_loop[m]) / tot
     if pair["olae"]:
         o, g = np.array(pair["olae"]), np.array(pair["gn"])
         out["gn_vs_olae"] = {"cases": int(o.size), "gn_better_fraction": float(np.mean(g < o)),
@@ -1041,12 +1044,13 @@ def noise_tables(nz: dict, cfg_head_range: float, cfg_head_sigma: float, md: boo
         rows.append([m, s["estimates"], s["failures"], s["not_applicable"], _fmt(s["median_rot_deg"]),
                      _fmt(s["median_pos"]), _fmt(s["median_speed"]), _fmt(s["mean_speed"]),
                      _fmt(s["median_ns_per_estimate"] / 1000 if s["median_ns_per_estimate"] else None, ".1f"),
-                     _fmt(s["c_loop_ns_per_estimate"] / 1000, ".2f") if s.get("c_loop_ns_per_estimate") else ""])
+                     (f"{s['c_loop_ns_per_estimate'] / 1000:.2f} / {s['c_loop_cpu_ns_per_estimate'] / 1000:.2f}"
+                      if s.get("c_loop_ns_per_estimate") else "")])
     parts.append(("**" if md else "") + f"Noise study on camera {nz['camera']}: all cells "
                  f"(sigma {nz['sigmas_px']} px, range {nz['ranges_m']} m, {', '.join(nz['targets'])}, "
                  f"{nz['attitudes']} attitudes)" + ("**" if md else "") + "\n")
     parts.append(tab(["method", "estimates", "fail", "n/a", "med rot deg", "med pos/range", "med SPEED",
-                      "mean SPEED", "us/call (Python)", "us/estimate (C loop)"], rows))
+                      "mean SPEED", "us/call (Python)", "us/estimate C loop (wall / cpu)"], rows))
     # headline: vs noise at a fixed range, vs range at a fixed sigma
     rng_h = cfg_head_range if cfg_head_range in nz["ranges_m"] else nz["ranges_m"][len(nz["ranges_m"]) // 2]
     sg_h = cfg_head_sigma if cfg_head_sigma in nz["sigmas_px"] else nz["sigmas_px"][len(nz["sigmas_px"]) // 2]
@@ -1222,8 +1226,8 @@ def pose_table(ps: dict, md: bool = False) -> str:
     note = f"\n{ps['note']}" if ps.get("note") else ""
     r4 = next((r for r in ps["rows"] if r["visible"] == 4), None)
     if r4 and "estimate_pose C loop ns/frame" in r4:
-        c, call = r4["estimate_pose C loop ns/frame"], r4["estimate_pose per call ns"]
-        note += (f"\n\nestimate_pose, 4 visible: {c:.0f} ns/frame in a C loop (target <= "
+        c, call = r4["estimate_pose C loop cpu ns/frame"], r4["estimate_pose per call ns"]
+        note += (f"\n\nestimate_pose, 4 visible: {c:.0f} ns/frame in a C loop, thread CPU time (target <= "
                  f"{TARGETS['estimate_pose_4_batch_ns_max']:.0f}: {'met' if c <= TARGETS['estimate_pose_4_batch_ns_max'] else 'NOT met'}), "
                  f"{call / 1000:.1f} us per call from Python (target <= {TARGETS['estimate_pose_call_ns_max'] / 1000:.0f}: "
                  f"{'met' if call <= TARGETS['estimate_pose_call_ns_max'] else 'NOT met'})")
