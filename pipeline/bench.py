@@ -915,9 +915,9 @@ def run_noise(cfg: Config, prog: Progress) -> dict:
                 t0 = time.perf_counter_ns()
                 try:
                     r = fn()
-                except cv2.error as exc:  # OpenCV refuses some inputs with an assertion: count why
+                except (cv2.error, ValueError) as exc:  # OpenCV refuses some inputs with an assertion: count why
                     r = None
-                    msg = str(exc).strip().splitlines()[-1][:160]
+                    msg = (str(exc).strip().splitlines() or [type(exc).__name__])[-1][:160]
                     errs = per_method[name]["errors"]
                     errs[msg] = errs.get(msg, 0) + 1
                 dt = time.perf_counter_ns() - t0
@@ -1072,7 +1072,7 @@ def noise_tables(nz: dict, cfg_head_range: float, cfg_head_sigma: float, md: boo
     notes = []
     for m, s in nz["summary"].items():
         for msg, cnt in s.get("opencv_errors", {}).items():
-            notes.append(f"{m}: {cnt} estimates refused by OpenCV: {msg}")
+            notes.append(f"{m}: {cnt} estimates refused: {msg}")
     notes.append("us/call (Python): median wall time of one call from Python, per case (cache-cold: the calls "
                  "alternate between methods). us/estimate (C loop): op_estimate_pose over all the study's frames "
                  "in a C loop. 'P3P + 4th point' is NumPy glue around the C P3P (pipeline.bench.p3p_only), so "
@@ -1297,22 +1297,28 @@ def _plots(report: dict, folder: str) -> list[str]:
         files.append("accuracy_hist.png")
     tm = report.get("time")
     if tm and tm["p3p"].get("3", {}).get("batch"):
-        labels, vals = [], []
+        labels, wall, cpu = [], [], []
         for u in ("3", "1"):
             for v, r in tm["p3p"].get(u, {}).get("batch", {}).items():
                 if isinstance(r, dict):
-                    labels.append(f"{v}\nu={u}")
-                    vals.append(r["ns"])
+                    labels.append(f"{v} u={u}")
+                    wall.append(r["ns"])
+                    cpu.append(r["cpu_ns"])
         for k, r in tm["olae"].items():
             if r.get("100_problems"):
-                labels += [f"olae\n{k}", f"olae_tailored\n{k}"]
-                vals += [r["100_problems"]["olae"]["ns"], r["100_problems"]["olae_tailored"]["ns"]]
-        fig, ax = plt.subplots(figsize=(max(8, len(vals) * 0.9), 4.5))
-        ax.bar(range(len(vals)), vals)
-        ax.set_xticks(range(len(vals)))
-        ax.set_xticklabels(labels, fontsize=7)
+                for name in ("olae", "olae_tailored"):
+                    labels.append(f"{name} {k}")
+                    wall.append(r["100_problems"][name]["ns"])
+                    cpu.append(r["100_problems"][name]["cpu_ns"])
+        x = np.arange(len(labels))
+        fig, ax = plt.subplots(figsize=(max(8, len(labels) * 0.8), 5))
+        ax.bar(x - 0.2, wall, 0.4, label="CLOCK_MONOTONIC (least disturbed round)")
+        ax.bar(x + 0.2, cpu, 0.4, label="thread CPU time")
+        ax.set_xticks(x)
+        ax.set_xticklabels(labels, rotation=40, ha="right", fontsize=8)
         ax.set_ylabel("ns per solve (C loop)")
-        ax.set_title("Solver time on this machine")
+        ax.set_title("Solver time on this machine (P3P: batch of distinct problems; OLAE: 100 problems)")
+        ax.legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(os.path.join(folder, "time.png"), dpi=110)
         plt.close(fig)
