@@ -1227,10 +1227,10 @@ def pose_table(ps: dict, md: bool = False) -> str:
     r4 = next((r for r in ps["rows"] if r["visible"] == 4), None)
     if r4 and "estimate_pose C loop ns/frame" in r4:
         c, call = r4["estimate_pose C loop cpu ns/frame"], r4["estimate_pose per call ns"]
+        c_max, call_max = TARGETS["estimate_pose_4_batch_ns_max"], TARGETS["estimate_pose_call_ns_max"]
         note += (f"\n\nestimate_pose, 4 visible: {c:.0f} ns/frame in a C loop, thread CPU time (target <= "
-                 f"{TARGETS['estimate_pose_4_batch_ns_max']:.0f}: {'met' if c <= TARGETS['estimate_pose_4_batch_ns_max'] else 'NOT met'}), "
-                 f"{call / 1000:.1f} us per call from Python (target <= {TARGETS['estimate_pose_call_ns_max'] / 1000:.0f}: "
-                 f"{'met' if call <= TARGETS['estimate_pose_call_ns_max'] else 'NOT met'})")
+                 f"{c_max:.0f}: {'met' if c <= c_max else 'NOT met'}), {call / 1000:.1f} us per call from Python "
+                 f"(target <= {call_max / 1000:.0f}: {'met' if call <= call_max else 'NOT met'})")
     return (_md_table if md else _table)(heads, rows) + note
 
 
