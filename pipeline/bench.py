@@ -257,9 +257,18 @@ def machine_info() -> dict:
         pass
     info["cpu"] = cpu
     try:
-        info["cpu_max_mhz"] = float(subprocess.run(["lscpu"], capture_output=True, text=True, timeout=5)
-                                    .stdout.split("CPU max MHz:")[1].split()[0])
-    except Exception:  # lscpu missing or no such line (VMs often have none)
+        info["loadavg_at_start"] = [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        pass
+    try:
+        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=5).stdout
+        info["lscpu"] = [ln for ln in lscpu.splitlines()
+                         if ln.split(":")[0].strip() in ("Architecture", "CPU(s)", "Vendor ID", "Model name",
+                                                         "CPU family", "Model", "Thread(s) per core",
+                                                         "Core(s) per socket", "Socket(s)", "CPU max MHz",
+                                                         "BogoMIPS", "Hypervisor vendor", "L1d cache",
+                                                         "L2 cache", "L3 cache")]
+    except Exception:  # lscpu missing: /proc/cpuinfo above is enough
         pass
     versions = {"numpy": np.__version__}
     for mod, attr in (("cv2", "__version__"), ("matplotlib", "__version__"), ("tqdm", "__version__"),
@@ -1362,7 +1371,10 @@ def render_text(report: dict, md: bool = False) -> str:
                      f"Machine: {m['cpu']}, {m['cores']} cores, {m['platform']}  \n"
                      f"Versions: " + ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v) +
                      f"  \nGit: {m.get('git_commit')}  \nSeed: {report['config']['seed']}, "
-                     f"quick: {report['config']['quick']}, wall time {report['wall_s']:.1f} s\n")
+                     f"quick: {report['config']['quick']}, wall time {report['wall_s']:.1f} s  \n"
+                     f"Load average (1, 5, 15 min) at start {m.get('loadavg_at_start')}, at end "
+                     f"{report.get('loadavg_at_end')} (other work on the machine inflates wall-clock times; "
+                     "the thread-CPU-time columns are robust to it)\n")
     if "accuracy" in report:
         acc = report["accuracy"]
         parts.append(h(f"P3P accuracy (thesis Tables 2 and 3), {acc['trials']} trials per u"))
@@ -1484,6 +1496,10 @@ def run(args) -> int:
         finally:
             prog.close()
         report["wall_s"] = time.perf_counter() - t_start
+        try:
+            report["loadavg_at_end"] = [round(x, 2) for x in os.getloadavg()]
+        except OSError:
+            pass
         print(render_text(report))
         if staging:
             report["plots"] = _plots(report, staging.tmp)
