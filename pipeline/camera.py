@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import re
+import reprlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,6 +24,25 @@ import yaml
 from .errors import UserError
 
 MODELS = {"plumb_bob": 5, "rational": 8, "fisheye": 4}
+#: largest image side accepted (OpenCV's own image I/O limit, 2**20 pixels)
+MAX_IMAGE_SIDE = 1 << 20
+#: most numbers a matrix field of a camera file may hold (checked before converting:
+#: a YAML alias bomb must not turn into a gigantic array)
+MAX_MATRIX_VALUES = 64
+
+
+def _count_leaves(value, limit: int, depth: int = 0) -> int:
+    """Number of scalars in nested lists, stopping early once over ``limit`` (or too deep)."""
+    if isinstance(value, (list, tuple)):
+        if depth > 3:
+            return limit + 1
+        n = 0
+        for v in value:
+            n += _count_leaves(v, limit - n, depth + 1)
+            if n > limit:
+                break
+        return n
+    return 1
 
 
 @dataclass
@@ -54,6 +74,8 @@ class Camera:
         self.width, self.height = int(self.width), int(self.height)
         if self.width <= 0 or self.height <= 0:
             raise UserError(f"image size must be positive, got {self.width}x{self.height}")
+        if self.width > MAX_IMAGE_SIDE or self.height > MAX_IMAGE_SIDE:
+            raise UserError(f"image size {self.width}x{self.height} is beyond {MAX_IMAGE_SIDE} pixels a side")
 
     @property
     def fx(self) -> float:
@@ -244,6 +266,10 @@ def load_camera(spec: str | os.PathLike) -> Camera:
         doc = _parse_yaml_opencv_or_ros(text)
     except yaml.YAMLError as exc:
         raise UserError(f"camera file {s}: not valid YAML ({exc})") from None
+    except RecursionError:
+        raise UserError(f"camera file {s}: nested too deeply to be a camera file") from None
+    except ValueError as exc:  # e.g. an integer literal beyond Python's digit limit
+        raise UserError(f"camera file {s}: {exc}") from None
     if not isinstance(doc, dict):
         raise UserError(f"camera file {s}: expected a mapping with camera_matrix and image_width/height")
     try:
@@ -264,8 +290,10 @@ def _parse_yaml_opencv_or_ros(text: str):
     def _matrix(loader, node):
         m = loader.construct_mapping(node, deep=True)
         try:
+            if _count_leaves(m["data"], MAX_MATRIX_VALUES) > MAX_MATRIX_VALUES:
+                raise ValueError("too many values")
             return np.asarray(m["data"], dtype=float).reshape(int(m["rows"]), int(m["cols"]))
-        except (KeyError, TypeError, ValueError):
+        except (KeyError, TypeError, ValueError, OverflowError):
             raise yaml.YAMLError("malformed !!opencv-matrix (needs rows, cols, data)") from None
 
     _Loader.add_constructor("tag:yaml.org,2002:opencv-matrix", _matrix)
@@ -280,24 +308,36 @@ def _matrix_from(value, what: str, shape=None) -> np.ndarray:
         rows, cols = value.get("rows"), value.get("cols")
     else:
         data, rows, cols = value, None, None
+    if _count_leaves(data, MAX_MATRIX_VALUES) > MAX_MATRIX_VALUES:
+        raise UserError(f"{what} must be a short list of numbers (at most {MAX_MATRIX_VALUES})")
     try:
         arr = np.asarray(data, dtype=float)
-    except (TypeError, ValueError):
-        raise UserError(f"{what} must be numbers, got {data!r}") from None
+    except (TypeError, ValueError, OverflowError):
+        raise UserError(f"{what} must be numbers, got {_short(data)}") from None
     if arr.ndim == 0:
         raise UserError(f"{what} must be a list of numbers")
     arr = arr.ravel()
     if rows is not None and cols is not None:
         try:
             if int(rows) * int(cols) != arr.size:
-                raise UserError(f"{what}: rows*cols = {rows}*{cols} but {arr.size} values")
-        except (TypeError, ValueError):
+                raise UserError(f"{what}: rows*cols = {_short(rows)}*{_short(cols)} but {arr.size} values")
+        except (TypeError, ValueError, OverflowError):
             raise UserError(f"{what}: rows and cols must be integers") from None
     if shape is not None:
         if arr.size != int(np.prod(shape)):
             raise UserError(f"{what} must have {int(np.prod(shape))} values, got {arr.size}")
         arr = arr.reshape(shape)
     return arr
+
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxtuple, _REPR.maxdict, _REPR.maxset = 2, 4, 4, 4, 4
+
+
+def _short(value, limit: int = 80) -> str:
+    """Bounded repr() for messages: a huge bad value must not flood the terminal."""
+    r = _REPR.repr(value)
+    return r if len(r) <= limit else r[: limit - 3] + "..."
 
 
 def _camera_from_doc(doc: dict) -> Camera:
@@ -309,7 +349,8 @@ def _camera_from_doc(doc: dict) -> Camera:
     if isinstance(model, str):
         model = _ROS_MODELS.get(model.strip().lower())
         if model is None:
-            raise UserError(f"unknown distortion_model {doc['distortion_model']!r}; known: {', '.join(_ROS_MODELS)}")
+            raise UserError(f"unknown distortion_model {_short(doc['distortion_model'])}; "
+                            f"known: {', '.join(_ROS_MODELS)}")
     else:
         model = "rational" if dist.size in (8, 12, 14) and np.any(dist[5:8]) else "plumb_bob"
     if model != "fisheye" and dist.size not in (4, 5, 8, 12, 14):
@@ -322,8 +363,8 @@ def _camera_from_doc(doc: dict) -> Camera:
         w, h = int(doc["image_width"]), int(doc["image_height"])
     except KeyError as exc:
         raise UserError(f"missing {exc.args[0]}") from None
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise UserError("image_width and image_height must be integers") from None
     known = {"camera_matrix", "distortion_coefficients", "distortion_model", "image_width", "image_height"}
-    extra = {k: v for k, v in doc.items() if k not in known}
+    extra = {k: v for k, v in doc.items() if isinstance(k, str) and k not in known}
     return Camera(K, dist, w, h, model=model, extra=extra)

@@ -25,6 +25,7 @@ from __future__ import annotations
 import itertools
 import math
 import os
+import reprlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,6 +35,20 @@ from .errors import UserError
 
 #: cosine below which an angle counts as a right angle (about 0.06 degrees)
 RIGHT_ANGLE_COS_TOL = 1e-3
+#: most emitters a target may have (the right-angle search is cubic in their number)
+MAX_EMITTERS = 64
+#: largest accepted |coordinate| of an emitter position or box extent, metres
+MAX_COORD_M = 1e6
+
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxtuple, _REPR.maxdict, _REPR.maxset = 2, 4, 4, 4, 4
+
+
+def _short(value, limit: int = 80) -> str:
+    """repr() cut to ``limit`` characters, so a huge bad value cannot flood the message."""
+    r = _REPR.repr(value)  # bounded depth and length: never walks a whole alias bomb
+    return r if len(r) <= limit else r[: limit - 3] + "..."
 
 
 @dataclass(frozen=True)
@@ -81,6 +96,9 @@ class Target:
     def __post_init__(self):
         if len(self.emitters) < 3:
             raise UserError(f"target {self.name!r} has {len(self.emitters)} emitters; at least 3 are needed")
+        if len(self.emitters) > MAX_EMITTERS:
+            raise UserError(f"target {self.name!r} has {len(self.emitters)} emitters; at most {MAX_EMITTERS} "
+                            "are supported")
         ids = [e.id for e in self.emitters]
         dupes = sorted({i for i in ids if ids.count(i) > 1})
         if dupes:
@@ -199,23 +217,39 @@ def load_target(spec: str | os.PathLike) -> Target:
     if not os.path.exists(s):
         raise UserError(f"target {s!r} is neither a preset ({', '.join(PRESETS)}) nor an existing file")
     try:
-        with open(s) as fh:
+        with open(s, encoding="utf-8") as fh:
             doc = yaml.safe_load(fh)
     except yaml.YAMLError as exc:
         raise UserError(f"target file {s}: not valid YAML ({exc})") from None
     except UnicodeDecodeError:
         raise UserError(f"target file {s}: not a text file") from None
+    except RecursionError:
+        raise UserError(f"target file {s}: nested too deeply to be a target file") from None
+    except ValueError as exc:  # e.g. an integer literal beyond Python's digit limit
+        raise UserError(f"target file {s}: {exc}") from None
     return target_from_dict(doc, source=s)
 
 
 def _vec3(value, what: str, source: str) -> np.ndarray:
+    # check the shape before converting: np.asarray on a YAML alias bomb would
+    # build a gigantic array, and Python ints beyond float range overflow
+    if not isinstance(value, (list, tuple)) or len(value) != 3:
+        raise UserError(f"{source}: {what} must be 3 finite numbers, got {_short(value)}")
     try:
-        v = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise UserError(f"{source}: {what} must be a list of 3 numbers, got {value!r}") from None
-    if v.shape != (3,) or not np.all(np.isfinite(v)):
-        raise UserError(f"{source}: {what} must be 3 finite numbers, got {value!r}")
+        v = np.array([float(x) for x in value], dtype=float)
+    except (TypeError, ValueError, OverflowError):
+        raise UserError(f"{source}: {what} must be a list of 3 numbers, got {_short(value)}") from None
+    if not np.all(np.isfinite(v)) or np.any(np.abs(v) > MAX_COORD_M):
+        raise UserError(f"{source}: {what} must be 3 finite numbers of magnitude <= {MAX_COORD_M:g}, "
+                        f"got {_short(value)}")
     return v
+
+
+def _scalar_str(value, what: str, source: str) -> str:
+    # str() of a nested YAML alias bomb would walk billions of shared nodes
+    if isinstance(value, (list, tuple, dict, set)):
+        raise UserError(f"{source}: {what} must be a string, got {type(value).__name__}")
+    return str(value)
 
 
 def target_from_dict(doc, source: str = "target") -> Target:
@@ -224,24 +258,27 @@ def target_from_dict(doc, source: str = "target") -> Target:
     raw = doc.get("emitters")
     if not isinstance(raw, list) or not raw:
         raise UserError(f"{source}: 'emitters' must be a non-empty list of {{id, position}}")
+    if len(raw) > MAX_EMITTERS:
+        raise UserError(f"{source}: {len(raw)} emitters; at most {MAX_EMITTERS} are supported")
     ems = []
     for n, e in enumerate(raw):
         if not isinstance(e, dict) or "position" not in e:
             raise UserError(f"{source}: emitter #{n} needs at least 'position' (and an 'id')")
-        eid = str(e.get("id", f"E{n}"))
+        eid = _scalar_str(e.get("id", f"E{n}"), f"emitter #{n} id", source)
         where = f"emitter {eid!r}"
         normal = e.get("normal")
         if normal is not None:
             normal = _vec3(normal, f"{where} normal", source)
-            nn = np.linalg.norm(normal)
+            nn = np.abs(normal).max()
             if nn == 0:
                 raise UserError(f"{source}: {where} normal is zero")
-            normal = normal / nn
+            normal = normal / nn  # scale first: the norm of a denormal vector is inexact
+            normal = normal / np.linalg.norm(normal)
         half = e.get("half_angle_deg")
         if half is not None:
             try:
                 half = float(half)
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 raise UserError(f"{source}: {where} half_angle_deg must be a number") from None
             if not 0 < half <= 180:
                 raise UserError(f"{source}: {where} half_angle_deg must be in (0, 180], got {half}")
@@ -250,9 +287,9 @@ def target_from_dict(doc, source: str = "target") -> Target:
             colour = tuple(float(c) for c in _vec3(colour, f"{where} colour", source))
         blink = e.get("blink")
         if blink is not None:
-            blink = str(blink)
+            blink = _scalar_str(blink, f"{where} blink", source)
             if not blink or set(blink) - {"0", "1"}:
-                raise UserError(f"{source}: {where} blink must be a string of 0 and 1, got {blink!r}")
+                raise UserError(f"{source}: {where} blink must be a string of 0 and 1, got {_short(blink)}")
         ems.append(Emitter(eid, _vec3(e["position"], f"{where} position", source), normal, half, colour, blink))
     box = None
     body = doc.get("body")
@@ -260,4 +297,4 @@ def target_from_dict(doc, source: str = "target") -> Target:
         box = _vec3(body["box"], "body box", source)
         if np.any(box < 0):
             raise UserError(f"{source}: body box extents must be >= 0")
-    return Target(str(doc.get("name", "custom")), ems, box=box)
+    return Target(_scalar_str(doc.get("name", "custom"), "name", source), ems, box=box)

@@ -44,7 +44,10 @@ def quat_from_matrix(R: np.ndarray) -> np.ndarray:
 def matrix_from_quat(q: np.ndarray) -> np.ndarray:
     """Quaternions ``(..., 4)`` as (qx, qy, qz, qw) -> rotation matrices ``(..., 3, 3)`` (normalised first)."""
     q = np.asarray(q, dtype=float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    # scale by the largest component first: the norm of (1e200, ...) would overflow to inf
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = q / np.max(np.abs(q), axis=-1, keepdims=True)
+        q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     R = np.stack([
         1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
@@ -78,7 +81,7 @@ def read_tum(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarra
     path = os.fspath(path)
     rows = []
     try:
-        with open(path, encoding="utf-8") as fh:
+        with open(path, encoding="utf-8-sig") as fh:  # -sig: tolerate a byte-order mark
             for lineno, line in enumerate(fh, 1):
                 s = line.strip()
                 if not s or s.startswith("#"):
@@ -90,8 +93,8 @@ def read_tum(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarra
                 try:
                     vals = [float(p) for p in parts]
                 except ValueError:
-                    raise UserError(f"{path}:{lineno}: not a number in {s!r}") from None
-                if not np.all(np.isfinite(vals)) or np.linalg.norm(vals[4:]) < 1e-9:
+                    raise UserError(f"{path}:{lineno}: not a number in {s[:80]!r}") from None
+                if not np.all(np.isfinite(vals)) or max(abs(v) for v in vals[4:]) < 1e-9:
                     raise UserError(f"{path}:{lineno}: values must be finite and the quaternion non-zero")
                 rows.append(vals)
     except UnicodeDecodeError:

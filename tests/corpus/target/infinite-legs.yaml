@@ -1,0 +1,32 @@
+body:
+  box:
+  - 0.1
+  - 0.2
+  - 0.0
+emitters:
+- id: a
+  position:
+  - 0
+  - 0
+  - -1.0e+308
+- id: 1000000000000000000000000000000
+  position:
+  - 0.1
+  - 0
+  - 0
+- blink: '1101'
+  colour:
+  - 1
+  - 0
+  - 0
+  half_angle_deg: 80
+  id: c
+  normal:
+  - 0
+  - 0
+  - 1
+  position:
+  - 0.1
+  - 0.2
+  - 0
+name: tri

@@ -1,0 +1,213 @@
+"""Hardening (issue #6): bad input never crashes, hangs or corrupts anything.
+
+* Python readers (target YAML, camera YAML in OpenCV and ROS form, TUM files,
+  and later board specs / image frames): hypothesis ``@given`` over raw bytes
+  and structurally wrong YAML, a fixed-seed mutation fuzzer, the checked-in
+  corpus of inputs that once broke something (tests/corpus/<reader>/), and
+  one regression test per fix.  Anything but ``UserError`` or a
+  ``ValueError``/``OSError`` with a message is a finding (tests/fuzz/readers_fuzz.py).
+* C core: built with AddressSanitizer + UndefinedBehaviorSanitizer (gcc),
+  running the core's known-answer driver and a deterministic random/mutation
+  fuzzer for a fixed number of inputs; the libFuzzer build is smoked when clang
+  is there (see tests/fuzz/README.md for the long runs).
+
+The long runs (>= 1e7 C inputs, tens of thousands per reader) are documented in
+tests/fuzz/README.md; CI runs the short smokes here.
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import pytest
+import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "fuzz"))
+
+import readers_fuzz as rf  # noqa: E402
+
+from pipeline.camera import load_camera  # noqa: E402
+from pipeline.errors import UserError  # noqa: E402
+from pipeline.target import load_target  # noqa: E402
+from pipeline.tum import matrix_from_quat, read_tum  # noqa: E402
+
+CORPUS = os.path.join(HERE, "corpus")
+BASE_READERS = ["target", "camera", "tum"]
+
+HYP = settings(max_examples=150, deadline=None, derandomize=True, database=None,
+               suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+
+
+def _assert_clean(name, data, tmp_path):
+    v = rf.run_one(name, data, str(tmp_path))
+    assert v.status != "finding", f"{name} reader on {data[:200]!r}...: {v.detail}"
+    return v
+
+
+# ---------------------------------------------------------------- hypothesis over the readers
+
+yaml_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=12)
+    | st.sampled_from(rf.NASTY_SCALARS[:40]),
+    lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=8) | st.integers(), inner, max_size=4),
+    max_leaves=12,
+)
+
+
+@pytest.mark.parametrize("name", BASE_READERS)
+@HYP
+@given(data=st.binary(max_size=3000))
+def test_readers_on_arbitrary_bytes(name, data, tmp_path):
+    _assert_clean(name, data, tmp_path)
+
+
+@pytest.mark.parametrize("name", ["target", "camera"])
+@HYP
+@given(data=st.data())
+def test_yaml_readers_on_structurally_wrong_documents(name, data, tmp_path):
+    seeds = rf.seed_inputs(name)
+    base = seeds[data.draw(st.integers(0, len(seeds) - 1), label="seed")]
+    doc = yaml.safe_load(base.decode().replace("!!opencv-matrix", "").replace("%YAML 1.2\n---\n", ""))
+    for _ in range(data.draw(st.integers(1, 3), label="mutations")):
+        paths = [p for p in rf._paths(doc) if p]
+        path = data.draw(st.sampled_from(paths), label="path")
+        parent = rf._get(doc, path[:-1])
+        if data.draw(st.booleans(), label="delete"):
+            del parent[path[-1]]
+        else:
+            parent[path[-1]] = data.draw(yaml_values, label="value")
+    _assert_clean(name, yaml.safe_dump(doc).encode(), tmp_path)
+
+
+@HYP
+@given(lines=st.lists(st.lists(st.sampled_from(
+    ["0", "1", "-1", "0.5", "nan", "inf", "-inf", "1e400", "1e200", "5e-324", "1_0", "0x1", "", "#", ",", "+1",
+     "1e", "\u0661", "\u00a0", "\x00", "True"]) | st.floats().map(repr) | st.text(max_size=4), max_size=10),
+    max_size=6))
+def test_tum_reader_on_wrong_lines(lines, tmp_path):
+    _assert_clean("tum", "\n".join(" ".join(ln) for ln in lines).encode("utf-8", "surrogatepass"), tmp_path)
+
+
+# ---------------------------------------------------------------- fixed-seed mutation fuzzing + hostile inputs
+
+@pytest.mark.parametrize("name,iterations", [("target", 400), ("camera", 400), ("tum", 2000)])
+def test_mutation_fuzz_smoke(name, iterations, tmp_path):
+    stats = rf.fuzz(name, iterations, seed=6, workdir=str(tmp_path), extra_inputs=rf.special_inputs(name))
+    assert stats.tried == iterations + len(rf.special_inputs(name))
+    assert stats.accepted > 0 and stats.rejected > 0  # the fuzzer reaches both sides
+    assert not stats.findings, "\n\n".join(f"{d[:300]!r}\n{v.detail}" for d, v in stats.findings[:3])
+
+
+def _corpus_files():
+    out = []
+    if os.path.isdir(CORPUS):
+        for reader in sorted(os.listdir(CORPUS)):
+            for f in sorted(os.listdir(os.path.join(CORPUS, reader))):
+                out.append(pytest.param(reader, os.path.join(CORPUS, reader, f), id=f"{reader}/{f}"))
+    return out
+
+
+@pytest.mark.parametrize("name,path", _corpus_files())
+def test_corpus_replay(name, path, tmp_path):
+    try:
+        import extra_readers  # noqa: F401  (registers board / image readers once they exist)
+    except ImportError:
+        pass
+    rf.reader("target")
+    if name not in rf.READERS:
+        pytest.skip(f"reader {name!r} not available yet")
+    with open(path, "rb") as fh:
+        _assert_clean(name, fh.read(), tmp_path)
+
+
+# ---------------------------------------------------------------- regression tests, one per fix
+
+def _write(tmp_path, text, name="f.yaml"):
+    p = tmp_path / name
+    p.write_bytes(text if isinstance(text, bytes) else text.encode())
+    return str(p)
+
+
+TRI = "emitters:\n  - {id: a, position: [0, 0, 0]}\n  - {id: b, position: [0.1, 0, 0]}\n  - {id: c, position: [0.1, 0.2, 0]}\n"
+CAM = "camera_matrix: [500, 0, 320, 0, 500, 240, 0, 0, 1]\nimage_width: 640\nimage_height: 480\n"
+
+
+@pytest.mark.parametrize("text,words", [pytest.param(*a, id=f"target-{n}") for n, a in enumerate([
+    (TRI.replace("[0.1, 0, 0]", "[" + str(10**400) + ", 0, 0]"), "3 numbers"),  # was OverflowError
+    (TRI.replace("[0.1, 0, 0]", "[1.0e300, 0, 0]"), "magnitude"),  # was inf legs / overflow warnings
+    (TRI.replace("position: [0.1, 0.2, 0]}", "position: [0.1, 0.2, 0], half_angle_deg: " + str(10**400) + "}"),
+     "half_angle_deg"),  # was OverflowError
+    (TRI.replace("position: [0.1, 0.2, 0]}", "position: [0.1, 0.2, 0], normal: [0, 1.0e308, 1]}"), "magnitude"),
+    (rf.deep_nesting(1500), "nested too deeply"),  # was RecursionError
+    (TRI.replace("[0.1, 0, 0]", "[" + "9" * 5000 + ", 0, 0]"), "digits"),  # bare ValueError without the file name
+    ("emitters:\n" + "".join(f"  - {{id: e{i}, position: [{i}, 0, {i % 2}]}}\n" for i in range(3000)), "at most 64"),
+    (rf.alias_bomb("p").replace("p: *l8", "emitters: [{position: *l8}, {position: [0,0,0]}, {position: [1,0,0]}]"),
+     "3 finite numbers"),  # was: np.asarray over 9**9 shared nodes (memory, minutes)
+    (rf.alias_bomb("name") + TRI, "name must be a string"),  # was: str() walking 9**9 nodes
+    (rf.alias_bomb("x") + TRI.replace("{id: a,", "{id: *l8,"), "id must be a string"),
+])])
+def test_target_reader_fixes(tmp_path, text, words):
+    with pytest.raises(UserError) as exc:
+        load_target(_write(tmp_path, text))
+    assert words in str(exc.value) and len(str(exc.value)) < 400
+
+
+def test_target_tiny_normal_is_normalised_exactly(tmp_path):
+    t = load_target(_write(tmp_path, TRI.replace("[0.1, 0.2, 0]}", "[0.1, 0.2, 0], normal: [5.0e-324, 0, 0]}")))
+    np.testing.assert_array_equal(t.emitters[2].normal, [1.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("text,words", [pytest.param(*a, id=f"camera-{n}") for n, a in enumerate([
+    (CAM.replace("640", ".inf"), "integers"),  # was OverflowError
+    (CAM.replace("640", str(10**30)), "beyond"),  # was accepted, then OverflowError in OpenCV
+    (CAM.replace("[500,", "[" + str(10**400) + ","), "numbers"),  # was OverflowError
+    ("camera_matrix: {rows: .inf, cols: 3, data: [500, 0, 320, 0, 500, 240, 0, 0, 1]}\nimage_width: 1\nimage_height: 1\n",
+     "integers"),  # was OverflowError
+    ("%YAML:1.0\n---\ncamera_matrix: !!opencv-matrix {rows: .inf, cols: 3, dt: d, data: [1,0,0,0,1,0,0,0,1]}\n",
+     "opencv-matrix"),  # was OverflowError
+    (rf.deep_nesting(1500, "{a: ", "}"), "nested too deeply"),  # was RecursionError
+    (rf.alias_bomb("camera_matrix") + "image_width: 1\nimage_height: 1\n", "short list"),  # was a 9**9 array
+    ("%YAML:1.0\n---\n" + rf.alias_bomb("x").replace("x: *l8", "camera_matrix: !!opencv-matrix {rows: 3, cols: 3, data: *l8}"),
+     "opencv-matrix"),
+    (CAM.replace("640", "9" * 5000), "digits"),
+])])
+def test_camera_reader_fixes(tmp_path, text, words):
+    with pytest.raises(UserError) as exc:
+        load_camera(_write(tmp_path, text))
+    assert words in str(exc.value) and len(str(exc.value)) < 400
+
+
+def test_camera_non_string_keys_are_not_kept_as_extras(tmp_path):
+    cam = load_camera(_write(tmp_path, CAM + "1: 2\nnote: kept\n"))
+    assert cam.extra == {"note": "kept"}
+    cam.save(tmp_path / "out.yaml")  # would fail on an int key
+    assert load_camera(str(tmp_path / "out.yaml")).extra.get("note") == "kept"
+
+
+def test_tum_huge_quaternion_gives_the_same_rotation(tmp_path):
+    q = np.array([0.2, -0.5, 0.3, 0.78])
+    small = _write(tmp_path, "0 1 2 3 " + " ".join(repr(float(v)) for v in q) + "\n", "a.tum")
+    huge = _write(tmp_path, "0 1 2 3 " + " ".join(repr(float(v) * 1e200) for v in q) + "\n", "b.tum")
+    _, R1, _ = read_tum(small)
+    _, R2, _ = read_tum(huge)  # the norm overflowed to inf: R was identity-like garbage
+    np.testing.assert_allclose(R2, R1, atol=1e-15)
+    np.testing.assert_allclose(R1[0] @ R1[0].T, np.eye(3), atol=1e-15)
+    np.testing.assert_allclose(matrix_from_quat(q * 1e-200), matrix_from_quat(q), atol=1e-15)
+
+
+def test_tum_byte_order_mark_is_accepted(tmp_path):
+    line = "0.5 1 2 3 0 0 0.6 0.8\n"
+    a = read_tum(_write(tmp_path, line, "a.tum"))
+    b = read_tum(_write(tmp_path, b"\xef\xbb\xbf" + line.encode(), "b.tum"))
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_tum_long_bad_line_gives_a_short_message(tmp_path):
+    with pytest.raises(UserError) as exc:
+        read_tum(_write(tmp_path, "x" * 1_000_000 + " 1 2 3 4 5 6 7\n", "a.tum"))
+    assert len(str(exc.value)) < 300
