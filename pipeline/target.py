@@ -145,7 +145,7 @@ class Target:
 
     def save(self, path: str | os.PathLike) -> None:
         with open(path, "w") as fh:
-            yaml.safe_dump(self.to_dict(), fh, sort_keys=False)
+            yaml.safe_dump(self.to_dict(), fh, sort_keys=False, default_flow_style=None)
 
 
 def find_right_angle_triples(positions: np.ndarray, cos_tol: float = RIGHT_ANGLE_COS_TOL) -> list[RightAngleTriple]:
