@@ -234,6 +234,9 @@ def _init_worker(cfg: SceneConfig, frames_dir: str) -> None:
     # one rasteriser thread per worker: J processes already use the cores (same pixels either way)
     os.environ.setdefault("LP_NUM_THREADS", "1")
     try:
+        import cv2
+
+        cv2.setNumThreads(1)  # nor OpenCV's pool, which a forked child must not use
         _worker = FrameRenderer(cfg)
     except BaseException as exc:  # noqa: BLE001 - re-raised by _render_one in the parent
         _worker_error = exc
