@@ -296,35 +296,46 @@ def _quartic_roots(a4, a3, a2, a1, a0):
 
 
 def _coeffs_general(fr, p1, p2, d12):
-    """Table 4 row 1, homogenised (times z^2)."""
+    """Table 4 row 1 (row 2 when d12 = 1), homogenised (times z^2) and factored.
+
+    Algebraically identical to the table's expanded sums; grouped into sums of
+    squares so that the small coefficients do not come out of cancellation
+    (with ``e = p1 - d12``, ``w = x p1 - y b d12``)::
+
+        a4 = -p2^4 (x^2 + y^2 + z^2)
+        a3 = 2 p2^3 d12 (b (y^2 + z^2) - x y)
+        a2 = p2^4 (x^2 + y^2) - p2^2 (w^2 + y^2 e^2 + z^2 (2 p1 e + d12^2 b^2))
+        a1 = 2 p2 d12 (b z^2 p1 e + p2^2 y (x - y b))
+        a0 = p2^2 (w^2 + y^2 e^2) - z^2 p1^2 e^2
+    """
     x, y, z, b = fr["x"], fr["y"], fr["z"], fr["b"]
-    x2, y2, z2, xy, b2 = x * x, y * y, z * z, x * y, b * b
-    p1_2, p2_2 = p1 * p1, p2 * p2
-    p2_3, p2_4, d2 = p2_2 * p2, p2_2 * p2_2, d12 * d12
-    a4 = -p2_4 * (x2 + y2 + z2)
-    a3 = 2.0 * p2_3 * d12 * (b * (z2 + y2) - xy)
-    a2 = (-y2 * p1_2 * p2_2 - y2 * p2_2 * d2 * b2 - y2 * p2_2 * d2 + y2 * p2_4 + x2 * p2_4
-          + 2.0 * p1 * p2_2 * d12 * z2 + 2.0 * xy * p1 * p2_2 * d12 * b - x2 * p1_2 * p2_2
-          + 2.0 * y2 * p1 * p2_2 * d12 - p2_2 * d2 * b2 * z2 - 2.0 * p1_2 * p2_2 * z2)
-    a1 = (2.0 * p1_2 * p2 * d12 * b * z2 + 2.0 * xy * p2_3 * d12 - 2.0 * y2 * p2_3 * d12 * b
-          - 2.0 * p1 * p2 * d2 * b * z2)
-    a0 = (-2.0 * xy * p1 * p2_2 * d12 * b + y2 * p2_2 * d2 + 2.0 * p1_2 * p1 * d12 * z2
-          - p1_2 * d2 * z2 + y2 * p1_2 * p2_2 - p1_2 * p1_2 * z2 - 2.0 * y2 * p2_2 * p1 * d12
-          + x2 * p1_2 * p2_2 + y2 * p2_2 * d2 * b2)
+    x2, y2, z2 = x * x, y * y, z * z
+    p2_2 = p2 * p2
+    e = p1 - d12
+    w = x * p1 - y * b * d12
+    sq = w * w + y2 * e * e
+    a4 = -p2_2 * p2_2 * (x2 + y2 + z2)
+    a3 = 2.0 * p2_2 * p2 * d12 * (b * (y2 + z2) - x * y)
+    a2 = p2_2 * (p2_2 * (x2 + y2) - sq - z2 * (2.0 * p1 * e + d12 * d12 * b * b))
+    a1 = 2.0 * p2 * d12 * (b * z2 * p1 * e + p2_2 * y * (x - y * b))
+    a0 = p2_2 * sq - z2 * p1 * p1 * e * e
     return a4, a3, a2, a1, a0
 
 
 def _coeffs_orthogonal(fr, u):
-    """Table 4 row 3 (p1 = d12 = 1, p2 = u), homogenised and divided by u^2 (a4 = -u^2)."""
+    """Table 4 row 3 (p1 = d12 = 1, p2 = u), homogenised, factored, divided by u^2::
+
+        a4 = -u^2, a3 = 2u (b (y^2 + z^2) - x y), a2 = u^2 (x^2 + y^2) - (x - y b)^2 - b^2 z^2,
+        a1 = 2u y (x - y b), a0 = (x - y b)^2
+    """
     x, y, z, b = fr["x"], fr["y"], fr["z"], fr["b"]
-    xy, y2 = x * y, y * y
-    yz2 = y2 + z * z
-    xyb = x - y * b
+    w = x - y * b
+    w2 = w * w
     a4 = -u * u + 0.0 * x
-    a3 = 2.0 * u * (b * yz2 - xy)
-    a2 = u * u * (x * x + y2) - x * x - b * b * yz2 + 2.0 * xy * b
-    a1 = 2.0 * u * (xy - y2 * b)
-    a0 = xyb * xyb
+    a3 = 2.0 * u * (b * (y * y + z * z) - x * y)
+    a2 = u * u * (x * x + y * y) - w2 - b * b * z * z
+    a1 = 2.0 * u * y * w
+    a0 = w2
     return a4, a3, a2, a1, a0
 
 

@@ -139,7 +139,7 @@ static double op_cubic_largest_root(double B, double C, double D)
 
 /* Roots of y^2 + beta y + gamma; returns 1 if they are real.  No division:
  * the roots are cosines, needed to an absolute, not relative, accuracy. */
-static int op_quadratic(double beta, double gamma, double *r1, double *r2)
+static inline int op_quadratic(double beta, double gamma, double *r1, double *r2)
 {
     const double disc = 0.25 * beta * beta - gamma;
     if (disc >= 0.0) {
@@ -197,7 +197,7 @@ static int op_quartic_real_roots(double A, double B, double C, double D, double 
 
 /* Step 4: depths of the candidate with cos(theta) = ct for target-frame
  * geometry P2 = (d12, 0, 0), P3 = (p1, p2, 0).  0 if unusable. */
-static int op_depths(const op_tau *T, double root, double p1, double p2, double d12, double l[3])
+static inline int op_depths(const op_tau *T, double root, double p1, double p2, double d12, double l[3])
 {
     double ct, num, den, h2, ih, sa, ca, e1, e2, ls;
     if (!(fabs(root) <= 1.0 + OP_COS_TOL)) return 0;
@@ -222,51 +222,42 @@ static int op_depths(const op_tau *T, double root, double p1, double p2, double 
  * distance equations (D = squared distances 12, 23, 13) for the k candidates together (independent work the
  * CPU can overlap), then the acceptance test; accepted depth triples are
  * compacted to the front of l, in order.  Returns how many. */
-static int op_polish_depths(const op_tau *T, const double D[3], int k, double l[4][3])
+static inline int op_polish_depths(const op_tau *T, const double D[3], int k, double l[4][3])
 {
     const double c12 = 1.0 - 0.5 * T->g12, c23 = 1.0 - 0.5 * T->g23, c13 = 1.0 - 0.5 * T->g13;
     const double g12 = T->g12, g23 = T->g23, g13 = T->g13;
     const double t12 = 0.5 * OP_ACCEPT_TOL * D[0], t23 = 0.5 * OP_ACCEPT_TOL * D[1],
                  t13 = 0.5 * OP_ACCEPT_TOL * D[2];
-    double Ji[4][9];
     int it, i, n = 0;
     for (i = 0; i < k; i++) {
         /* half Jacobian [[ja, jb, 0], [0, jc, jd], [je, 0, jf]] at the start,
-         * inverted in closed form once; every step reuses it (chord method) */
-        const double l1 = l[i][0], l2 = l[i][1], l3 = l[i][2];
+         * inverted in closed form once; every step reuses it (chord method).
+         * The candidates are independent: the CPU overlaps them. */
+        double l1 = l[i][0], l2 = l[i][1], l3 = l[i][2];
         const double ja = l1 - c12 * l2, jb = l2 - c12 * l1;
         const double jc = l2 - c23 * l3, jd = l3 - c23 * l2;
         const double je = l1 - c13 * l3, jf = l3 - c13 * l1;
         const double det = ja * jc * jf + jb * jd * je;
         const double inv = (det != 0.0) ? 1.0 / det : 0.0;
-        Ji[i][0] = jc * jf * inv;
-        Ji[i][1] = -jb * jf * inv;
-        Ji[i][2] = jb * jd * inv;
-        Ji[i][3] = jd * je * inv;
-        Ji[i][4] = ja * jf * inv;
-        Ji[i][5] = -ja * jd * inv;
-        Ji[i][6] = -jc * je * inv;
-        Ji[i][7] = jb * je * inv;
-        Ji[i][8] = ja * jc * inv;
-    }
-    for (it = 0; it < OP_GN_ITERATIONS; it++) {
-        for (i = 0; i < k; i++) {
-            const double l1 = l[i][0], l2 = l[i][1], l3 = l[i][2];
-            const double h12 = 0.5 * ((l1 - l2) * (l1 - l2) + l1 * l2 * g12 - D[0]);
-            const double h23 = 0.5 * ((l2 - l3) * (l2 - l3) + l2 * l3 * g23 - D[1]);
-            const double h13 = 0.5 * ((l1 - l3) * (l1 - l3) + l1 * l3 * g13 - D[2]);
-            const double *J = Ji[i];
-            l[i][0] = l1 - (J[0] * h12 + J[1] * h23 + J[2] * h13);
-            l[i][1] = l2 - (J[3] * h12 + J[4] * h23 + J[5] * h13);
-            l[i][2] = l3 - (J[6] * h12 + J[7] * h23 + J[8] * h13);
+        const double J0 = jc * jf * inv, J1 = -jb * jf * inv, J2 = jb * jd * inv;
+        const double J3 = jd * je * inv, J4 = ja * jf * inv, J5 = -ja * jd * inv;
+        const double J6 = -jc * je * inv, J7 = jb * je * inv, J8 = ja * jc * inv;
+        double h12, h23, h13;
+        for (it = 0;; it++) {
+            h12 = 0.5 * ((l1 - l2) * (l1 - l2) + l1 * l2 * g12 - D[0]);
+            h23 = 0.5 * ((l2 - l3) * (l2 - l3) + l2 * l3 * g23 - D[1]);
+            h13 = 0.5 * ((l1 - l3) * (l1 - l3) + l1 * l3 * g13 - D[2]);
+            if (it == OP_GN_ITERATIONS) break;
+            {
+                const double d1 = J0 * h12 + J1 * h23 + J2 * h13;
+                const double d2 = J3 * h12 + J4 * h23 + J5 * h13;
+                const double d3 = J6 * h12 + J7 * h23 + J8 * h13;
+                l1 -= d1;
+                l2 -= d2;
+                l3 -= d3;
+            }
         }
-    }
-    for (i = 0; i < k; i++) {
-        const double l1 = l[i][0], l2 = l[i][1], l3 = l[i][2];
-        const double h12 = 0.5 * ((l1 - l2) * (l1 - l2) + l1 * l2 * g12 - D[0]);
-        const double h23 = 0.5 * ((l2 - l3) * (l2 - l3) + l2 * l3 * g23 - D[1]);
-        const double h13 = 0.5 * ((l1 - l3) * (l1 - l3) + l1 * l3 * g13 - D[2]);
-        /* NaN fails every comparison */
+        /* accept: relative residuals within OP_ACCEPT_TOL, depths > 0; NaN fails */
         if (fabs(h12) <= t12 && fabs(h23) <= t23 && fabs(h13) <= t13 && l1 > 0.0 && l2 > 0.0 && l3 > 0.0) {
             l[n][0] = l1;
             l[n][1] = l2;
@@ -278,7 +269,7 @@ static int op_polish_depths(const op_tau *T, const double D[3], int k, double l[
 }
 
 /* Steps 3-5 from the monic quartic c: the accepted depth triples, in order. */
-static int op_candidates(const op_tau *T, const double c[4], double p1, double p2, double d12,
+static inline int op_candidates(const op_tau *T, const double c[4], double p1, double p2, double d12,
                          const double D[3], double l[4][3])
 {
     double roots[4];
@@ -338,22 +329,25 @@ static int op_general_geometry_init(const double P[9], op_general_geometry *G)
     return 1;
 }
 
-/* Table 4 row 1 (d12 general) or row 2 (d12 = 1), homogenised, monic. */
+/* Table 4 row 1 (d12 general) or row 2 (d12 = 1), homogenised, monic.
+ * Factored into sums of squares (algebraically identical to the table, but the
+ * small coefficients no longer come out of cancellation); e = p1 - d12,
+ * w = x p1 - y b d12:
+ *   a4 = -p2^4 (x^2 + y^2 + z^2),  a3 = 2 p2^3 d12 (b (y^2 + z^2) - x y),
+ *   a2 = p2^4 (x^2 + y^2) - p2^2 (w^2 + y^2 e^2 + z^2 (2 p1 e + d12^2 b^2)),
+ *   a1 = 2 p2 d12 (b z^2 p1 e + p2^2 y (x - y b)),
+ *   a0 = p2^2 (w^2 + y^2 e^2) - z^2 p1^2 e^2. */
 static void op_coeffs_general(const op_tau *T, double p1, double p2, double d12, double c[4])
 {
     const double x = T->x, y = T->y, z = T->z, b = T->b;
-    const double x2 = x * x, y2 = y * y, z2 = z * z, xy = x * y, b2 = b * b;
-    const double p1_2 = p1 * p1, p2_2 = p2 * p2, p2_3 = p2_2 * p2, p2_4 = p2_2 * p2_2, d2 = d12 * d12;
-    const double a4 = -p2_4 * (x2 + y2 + z2);
-    const double a3 = 2.0 * p2_3 * d12 * (b * (z2 + y2) - xy);
-    const double a2 = -y2 * p1_2 * p2_2 - y2 * p2_2 * d2 * b2 - y2 * p2_2 * d2 + y2 * p2_4 + x2 * p2_4 +
-                      2.0 * p1 * p2_2 * d12 * z2 + 2.0 * xy * p1 * p2_2 * d12 * b - x2 * p1_2 * p2_2 +
-                      2.0 * y2 * p1 * p2_2 * d12 - p2_2 * d2 * b2 * z2 - 2.0 * p1_2 * p2_2 * z2;
-    const double a1 = 2.0 * p1_2 * p2 * d12 * b * z2 + 2.0 * xy * p2_3 * d12 - 2.0 * y2 * p2_3 * d12 * b -
-                      2.0 * p1 * p2 * d2 * b * z2;
-    const double a0 = -2.0 * xy * p1 * p2_2 * d12 * b + y2 * p2_2 * d2 + 2.0 * p1_2 * p1 * d12 * z2 -
-                      p1_2 * d2 * z2 + y2 * p1_2 * p2_2 - p1_2 * p1_2 * z2 - 2.0 * y2 * p2_2 * p1 * d12 +
-                      x2 * p1_2 * p2_2 + y2 * p2_2 * d2 * b2;
+    const double x2 = x * x, y2 = y * y, z2 = z * z, p2_2 = p2 * p2;
+    const double e = p1 - d12, w = x * p1 - y * b * d12;
+    const double sq = w * w + y2 * e * e;
+    const double a4 = -p2_2 * p2_2 * (x2 + y2 + z2);
+    const double a3 = 2.0 * p2_2 * p2 * d12 * (b * (y2 + z2) - x * y);
+    const double a2 = p2_2 * (p2_2 * (x2 + y2) - sq - z2 * (2.0 * p1 * e + d12 * d12 * b * b));
+    const double a1 = 2.0 * p2 * d12 * (b * z2 * p1 * e + p2_2 * y * (x - y * b));
+    const double a0 = p2_2 * sq - z2 * p1 * p1 * e * e;
     const double inv = 1.0 / a4;
     c[0] = a3 * inv;
     c[1] = a2 * inv;
@@ -475,13 +469,15 @@ int op_p3p_kneip_orthogonal(const double f[9], const op_orthogonal_geometry *g, 
     int i, n;
     if (!(g->u > 0.0) || !op_tau_frame(f, &T)) return 0;
     {
-        /* Table 4 row 3 (p1 = 1, p2 = u), homogenised, divided by a4 = -u^2 */
+        /* Table 4 row 3 (p1 = 1, p2 = u), homogenised, factored, divided by a4 = -u^2:
+         * a3 = 2u (b (y^2 + z^2) - x y), a2 = u^2 (x^2 + y^2) - (x - y b)^2 - b^2 z^2,
+         * a1 = 2u y (x - y b), a0 = (x - y b)^2 */
         const double x = T.x, y = T.y, z = T.z, b = T.b;
-        const double xy = x * y, y2 = y * y, yz2 = y2 + z * z, xyb = x - y * b;
-        c[0] = g->m2_inv_u * (b * yz2 - xy);
-        c[1] = g->minv_u2 * (g->d23sq * (x * x + y2) - x * x - b * b * yz2 + 2.0 * xy * b);
-        c[2] = g->m2_inv_u * (xy - y2 * b);
-        c[3] = g->minv_u2 * xyb * xyb;
+        const double y2 = y * y, w = x - y * b, w2 = w * w;
+        c[0] = g->m2_inv_u * (b * (y2 + z * z) - x * y);
+        c[1] = g->minv_u2 * (g->d23sq * (x * x + y2) - w2 - b * b * z * z);
+        c[2] = g->m2_inv_u * y * w;
+        c[3] = g->minv_u2 * w2;
     }
     D[0] = 1.0;
     D[1] = g->d23sq;
@@ -499,13 +495,13 @@ int op_p3p_kneip_square(const double f[9], double a, double R[36], double t[12])
     int i, n;
     if (!(a > 0.0) || !isfinite(a) || !op_tau_frame(f, &T)) return 0;
     {
-        /* Table 4 row 4 (p1 = p2 = 1), homogenised, divided by a4 = -1 */
+        /* Table 4 row 4 (p1 = p2 = 1), homogenised, factored, divided by a4 = -1 */
         const double x = T.x, y = T.y, z = T.z, b = T.b;
-        const double xy = x * y, y2 = y * y, yz2 = y2 + z * z, xyb = x - y * b;
-        c[0] = -2.0 * (b * yz2 - xy);
-        c[1] = -(y2 - b * b * yz2 + 2.0 * xy * b);
-        c[2] = -2.0 * (xy - y2 * b);
-        c[3] = -xyb * xyb;
+        const double y2 = y * y, w = x - y * b, w2 = w * w;
+        c[0] = -2.0 * (b * (y2 + z * z) - x * y);
+        c[1] = w2 + b * b * z * z - (x * x + y2);
+        c[2] = -2.0 * y * w;
+        c[3] = -w2;
     }
     n = op_candidates(&T, c, 1.0, 1.0, 1.0, D, l);
     for (i = 0; i < n; i++) op_pose_canonical(f, l[i], 1.0, a, R + 9 * i, t + 3 * i);
