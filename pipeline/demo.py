@@ -6,8 +6,9 @@ by Gaussian pixel noise and turned back into a bearing (the camera's exact
 inverse), exactly the input a detector would hand to the pose stage.  Then
 ``estimate_pose`` (with and without Gauss-Newton) and OpenCV's AP3P and SQPNP
 (from the same bearings, K = I) each solve every frame, and a table reports
-poses found, median rotation and relative translation error and the median
-time per call (a single frame per call from Python, as a tracker would call).
+poses found, median rotation and relative translation error, the median
+time per call (a single frame per call from Python, as a tracker would call)
+and, for ``estimate_pose``, the time per frame of one batched call.
 
 Visibility: an emitter is seen when it projects inside the image, faces the
 camera within its emission cone, and (box targets) at least one of the three
@@ -119,13 +120,14 @@ def run(args) -> int:
     names = [s for s in args.target.split(",") if s.strip()]
     if not names:
         raise UserError("--target: give at least one target")
+    targets = [load_target(name.strip()) for name in names]
     print(f"camera {args.camera}, {args.frames} random poses per target, range {args.range_m[0]:g}-"
           f"{args.range_m[1]:g} m, pixel noise {args.noise:g} px, seed {args.seed}")
-    header = f"{'target':<8} {'method':<22} {'frames':>6} {'found':>6} {'rot med deg':>12} {'t err/range':>12} {'us/call':>8}"
+    header = (f"{'target':<8} {'method':<22} {'frames':>6} {'found':>6} {'rot med deg':>12} {'t err/range':>12} "
+              f"{'us/call':>8} {'batch ns/frame':>15}")
     print(header)
     print("-" * len(header))
-    for name in names:
-        target = load_target(name.strip())
+    for target in targets:
         rng = np.random.default_rng(args.seed)
         b, vis, Rt, tt = synthetic_views(target, camera, args.frames, args.noise, args.range_m, rng)
         rng_m = np.linalg.norm(tt, axis=1)
@@ -136,15 +138,20 @@ def run(args) -> int:
             ("opencv SQPNP", lambda bb, vv: opencv_pose(bb, target, "sqpnp", vv)),
         ]
         nvis = vis.sum(axis=1)
+        estimate_pose(b[:1], target, vis[:1])  # builds the per-target C struct once, outside the timing
         for label, fn in methods:
+            t0 = time.perf_counter()
             res = fn(b, vis)
+            batch_ns = 1e9 * (time.perf_counter() - t0) / args.frames
             ok = np.asarray(res.ok)
             rot = rotation_error_deg(res.R, Rt)[ok]
             terr = (np.linalg.norm(res.t - tt, axis=1) / rng_m)[ok]
             us = 1e6 * _time_per_call(lambda f: fn(b[f], vis[f]), min(args.frames, 200))
             med_r = f"{np.median(rot):.4f}" if ok.any() else "-"
             med_t = f"{np.median(terr):.2e}" if ok.any() else "-"
-            print(f"{target.name:<8} {label:<22} {args.frames:>6} {int(ok.sum()):>6} {med_r:>12} {med_t:>12} {us:>8.1f}")
+            bcol = f"{batch_ns:.0f}" if label.startswith("estimate_pose") else "-"
+            print(f"{target.name:<8} {label:<22} {args.frames:>6} {int(ok.sum()):>6} {med_r:>12} {med_t:>12} "
+                  f"{us:>8.1f} {bcol:>15}")
         print(f"{'':<8} (frames with >= 4 emitters seen: {int((nvis >= 4).sum())}; emitters seen per frame: "
               f"median {int(np.median(nvis))})")
     return 0
