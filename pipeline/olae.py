@@ -30,6 +30,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import _core
+
+_F64 = np.dtype(np.float64)
+
 #: the tailored C form stores at most this many target points (OP_OLAE_MAX_POINTS)
 MAX_TAILORED_POINTS = 16
 
@@ -192,10 +196,18 @@ def olae(body_points, cam_points, weights=None, *, prior=None, backend: str = "c
     R : (..., 3, 3) and t : (..., 3) with ``cam ~= R @ body + t``; NaN where the
     input was degenerate or non-finite (see :func:`olae_ok`).
     """
+    if backend == "c":
+        b, c = body_points, cam_points
+        if (weights is None and prior is None and type(b) is np.ndarray and type(c) is np.ndarray
+                and b.dtype is _F64 and c.dtype is _F64 and b.shape == c.shape and b.ndim >= 2
+                and b.shape[-1] == 3 and b.shape[-2] >= 3):
+            # fast path: same shapes, float64, no weights: no broadcasting work
+            n = b.shape[-2]
+            R, t = _core.olae(b.reshape(-1, n, 3), c.reshape(-1, n, 3), None, None)
+            return R.reshape(b.shape[:-2] + (3, 3)), t.reshape(b.shape[:-2] + (3,))
     _check_backend(backend)
     if backend == "numpy":
         return _olae_np(body_points, cam_points, weights, prior)
-    from . import _core
 
     body, cam, w, batch = _broadcast(body_points, cam_points, weights)
     n = body.shape[-2]
@@ -242,8 +254,6 @@ class OlaeTarget:
         self.B = np.einsum("n,ni,nj->ij", w, self.q, self.q)
         if not _spans_plane(self.B):
             raise ValueError("OlaeTarget: body points are coincident or collinear")
-        from . import _core
-
         self._blob = _core.olae_target_init(np.ascontiguousarray(P), np.ascontiguousarray(w))
 
 
@@ -261,8 +271,6 @@ def olae_tailored(target: OlaeTarget, cam_points, *, prior=None, backend: str = 
     if backend == "numpy":
         # the reference: same algebra as olae() with the body side taken from the target
         return _olae_np(target.points, cam, target.weights, prior)
-    from . import _core
-
     batch = cam.shape[:-2]
     c = np.ascontiguousarray(cam.reshape(-1, target.n, 3))
     R0 = None
