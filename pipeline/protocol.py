@@ -91,3 +91,50 @@ def summarize(err: np.ndarray, miss_tol: float = 1e-6) -> dict:
         "p999": float(np.percentile(err, 99.9)),
         "max": float(np.max(err)),
     }
+
+
+def run(trials: int = 100_000, seed: int = 0, backend: str = "c") -> list[dict]:
+    """The protocol for every Kneip variant and u in {1, 3}: one summary dict per (variant, u)."""
+    from tqdm import tqdm
+
+    from . import p3p
+
+    cases = [(v, u) for u in (1.0, 3.0) for v in p3p.VARIANTS if not (v == "kneip_square" and u != 1.0)]
+    rows = []
+    data = {u: thesis_trials(trials, u, seed) for u in (1.0, 3.0)}
+    for variant, u in tqdm(cases, desc="P3P protocol", unit="case", leave=False):
+        tr = data[u]
+        if variant in ("kneip", "kneip_normalized"):
+            R, t, n = getattr(p3p, variant)(tr["bearings"], rectangle(u)[:3], backend=backend)
+        elif variant == "kneip_orthogonal":
+            R, t, n = p3p.kneip_orthogonal(tr["bearings"], 1.0, u, backend=backend)
+        else:
+            R, t, n = p3p.kneip_square(tr["bearings"], 1.0, backend=backend)
+        s = summarize(worst_corner_error(R, t, n, tr["R"], tr["t"], tr["points"]))
+        rows.append({"variant": variant, "u": u, **s})
+    return rows
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(
+        prog="python -m pipeline.protocol",
+        description="Thesis P3P accuracy protocol (ch. III.B) for every Kneip variant: misses "
+        "(no candidate within 1e-6), median, 99.9th percentile and max worst-corner error.")
+    ap.add_argument("--trials", type=int, default=100_000, help="trials per aspect ratio (default 1e5)")
+    ap.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    ap.add_argument("--backend", choices=("c", "numpy"), default="c", help="solver backend (default c)")
+    args = ap.parse_args(argv)
+    if args.trials < 1:
+        ap.error("--trials must be >= 1")
+    print(f"| variant | u | trials | misses | median | 99.9th pct | max |")
+    print(f"|---|---|---|---|---|---|---|")
+    for r in run(args.trials, args.seed, args.backend):
+        print(f"| {r['variant']} | {r['u']:g} | {r['trials']} | {r['misses']} | {r['median']:.2e} | "
+              f"{r['p999']:.2e} | {r['max']:.2e} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
