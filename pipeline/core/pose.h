@@ -9,7 +9,9 @@
  *     |(b_j - b_i) x (b_k - b_i)| (twice the area of the bearing triangle on
  *     the unit sphere: wide, non-degenerate view of the corner) is tried
  *     first, then the next best, up to OP_POSE_TRIPLE_TRIES triples, until
- *     P3P gives a candidate;
+ *     P3P gives a candidate; if no right-angle triple is seen at all (4
+ *     alternate vertices of a box), the general op_p3p_kneip runs on the seen
+ *     triple of largest bearing-triangle area, in the body frame;
  *  3. tailored P3P (op_p3p_kneip_square when a == b, op_p3p_kneip_orthogonal
  *     otherwise, on the geometry precomputed per triple), candidates mapped to
  *     the body frame with the triple's canonical->body transform;
@@ -22,8 +24,8 @@
  *     OP_POSE_OLAE_PASSES such passes, each placing the points from the last pose;
  *  6. optional (OP_POSE_GAUSS_NEWTON): Gauss-Newton on the tangent-plane bearing
  *     error r_i = (b_i x X_i) / (b_i . X_i) over every seen emitter (ch. V.H's
- *     optimal estimate), at most OP_POSE_GN_MAX_ITER steps, a step kept only
- *     if it lowers the cost;
+ *     optimal estimate), at most OP_POSE_GN_MAX_ITER steps, a step kept unless it
+ *     raises the cost beyond rounding, stopped when the step is negligible;
  *  7. residuals: angle between b_i and R P_i + t per seen emitter, and their RMS.
  *
  * Failure: R, t, residuals NaN, triple -1, return 0.  No allocation, no globals.
