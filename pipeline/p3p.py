@@ -32,6 +32,9 @@ What differs from the original paper's code (all documented in the README):
   ``phi1^2 -> x^2``, ``phi1 phi2 -> x y``, ``phi2^2 -> y^2``, ``1 -> z^2``: no
   division by ``z`` (which vanishes when the camera nears the target plane)
   and none by ``phi2`` in ``cot(alpha)``;
+* the coefficients are *factored* into sums of squares (algebraically equal
+  to Table 4, see :func:`_coeffs_general`), so the small ones do not come out
+  of cancellation; for the orthogonal target ``a0 = (x - y b)^2``;
 * no reordering of P1/P2 in any variant: the candidates are recovered as the
   three depths ``lambda_i`` (``|CP1|`` by the sine rule, ``|CP2|``, ``|CP3|``
   in the target frame), which do not depend on the sign of ``sin(theta)``;
@@ -39,19 +42,22 @@ What differs from the original paper's code (all documented in the README):
   so ``theta < 0`` needs no special case (ch. IV.A);
 * ``sin(alpha)``, ``cos(alpha)`` come from the numerator and denominator of
   ``cot(alpha)`` with one square root (no ``sqrt(1 - c^2)``);
-* complex root pairs of the quartic are skipped; real roots are polished: a
-  guarded Newton step on the quartic, then two Gauss-Newton steps on the
-  three depths (as Lambda Twist does), with the distance residual written
-  ``(l_i - l_j)^2 + l_i l_j |f_i - f_j|^2 - d_ij^2`` (no cancellation of
-  range-sized squares); a candidate whose depths then miss the three distance
-  equations by more than ``1e-4`` relative, or with a depth ``<= 0``, is
-  dropped.
+* the quartic is solved by Ferrari through the resolvent cubic, whose largest
+  root (closed form; the C core takes its cube root by a bit estimate and
+  two Halley steps, mirrored here) gets one Newton step; complex root pairs
+  are skipped; then the three depths of every candidate get two Gauss-Newton
+  steps (chord: the Jacobian of the first reused), as Lambda Twist does,
+  with the distance residual written ``(l_i - l_j)^2 + l_i l_j |f_i - f_j|^2 -
+  d_ij^2`` (no cancellation of range-sized squares, insensitive to the
+  last-bit norm of the bearings); a candidate whose depths then miss the
+  three distance equations by more than ``1e-4`` relative, or with a depth
+  ``<= 0``, is dropped.
 
 Bad input gives ``n = 0``: non-finite values, bearings that are not unit
 (``| |f|^2 - 1 | > 1e-6``; bearings are *not* renormalised), bearings whose
 determinant ``|det[f1 f2 f3]| <= 1e-12`` (identical, parallel or coplanar
-bearings: collinear image points), coincident or collinear points, ``a <= 0``
-or ``b <= 0``.  Wrong shapes or dtypes raise ``ValueError`` / ``TypeError``.
+bearings: collinear image points), coincident or collinear points, ``a <= 0``,
+``b <= 0`` or ``b / a`` not representable.  Wrong shapes or dtypes raise ``ValueError`` / ``TypeError``.
 """
 from __future__ import annotations
 
@@ -63,7 +69,7 @@ MAX_SOLUTIONS = 4
 UNIT_TOL = 1e-6
 #: |det[f1 f2 f3]| <= DET_TOL: coplanar / parallel bearings, no solution
 DET_TOL = 1e-12
-#: points with |(P2-P1) x (P3-P1)| <= COLLINEAR_TOL * max(|P2-P1|, |P3-P1|)^2 are collinear
+#: points with |(P2-P1) x (P3-P1)| / |P2-P1| <= COLLINEAR_TOL * max(|P2-P1|, |P3-P1|) are collinear
 COLLINEAR_TOL = 1e-10
 #: a candidate whose relative distance residual exceeds this after polishing is dropped
 ACCEPT_TOL = 1e-4

@@ -7,17 +7,18 @@
  *  1. tau frame of eq. (3): tx = f1, tz = f1 x f2 / |f1 x f2|, ty = tz x tx;
  *     f3 there is (x, y, z); b = cot(beta) = (f1 . f2) / |f1 x f2|.
  *  2. quartic in cos(theta), Table 4, *homogenised*: every coefficient times
- *     z^2 (phi1 = x/z, phi2 = y/z), so nothing is divided by z.
+ *     z^2 (phi1 = x/z, phi2 = y/z), so nothing is divided by z; and factored
+ *     into sums of squares, so small coefficients are not cancellation noise.
  *  3. roots: Ferrari through the resolvent cubic (largest root, closed form +
- *     Newton), stable quadratics; complex pairs skipped; a guarded Newton step
- *     on the quartic.
+ *     one Newton step), quadratics; complex pairs skipped (OP_QUARTIC_NEWTON
+ *     guarded Newton steps on the quartic, 0: the depth polish does it).
  *  4. per real root c = cos(theta) in [-1, 1]: cot(alpha) = num / den,
  *     sin(alpha) = |den| / h, cos(alpha) = sgn(den) num / h, h = |(num, den)|;
  *     depths l1 = |CP1| = d12 (b sin + cos)(alpha) (sine rule),
  *     l2 = |CP2| = d12 sin(alpha) / sin(beta), l3 = |CP3| in the target frame
  *     (needs sin(theta)^2 only: the sign of theta never matters).
  *  5. Gauss-Newton on |l_i f_i - l_j f_j|^2 = d_ij^2 in the cancellation-free
- *     form (l_i - l_j)^2 + l_i l_j |f_i - f_j|^2 (two steps); a candidate whose
+ *     form (l_i - l_j)^2 + l_i l_j |f_i - f_j|^2 (two chord steps); a candidate whose
  *     relative residual then exceeds 1e-4, or with a depth <= 0, is dropped.
  *  6. pose from the camera-frame points X_i = l_i f_i: the target-frame axes
  *     in the camera are ex = (X2 - X1) / d12, ey = (X3 - X1 - p1 ex) / p2,
