@@ -65,7 +65,9 @@ def add_parser(subparsers) -> None:
     g.add_argument("--sun-intensity", type=float, default=8.0, help="directional light intensity [8]")
     g.add_argument("--stars", type=int, default=0, metavar="N", help="N background stars [0]")
     g.add_argument("--glints", type=int, default=0, metavar="N",
-                   help="up to N false blobs (sun glints) on the body per frame [0]")
+                   help="N false blobs (sun glints) per frame, 0.3-1x an emitter's brightness [0]")
+    g.add_argument("--glint-where", default="body", choices=["body", "image"],
+                   help="glints on the body's silhouette (anywhere while it is out of view) or anywhere [body]")
     g.add_argument("--earth", action="store_true", help="a bright Earth-limb region in the background")
     g = p.add_argument_group("trajectory")
     g.add_argument("--trajectory", default="approach", metavar="KIND|FILE.tum",
@@ -181,7 +183,8 @@ def run(args) -> int:
                       sensor=Sensor(args.exposure, args.noise, args.full_well, args.bit_depth),
                       seed=args.seed, fps=args.fps, colour=args.colour, psf_sigma=args.psf_sigma,
                       emitter_peak=args.emitter_peak, sun_az_el_deg=tuple(args.sun),
-                      sun_intensity=args.sun_intensity, stars=args.stars, glints=args.glints, earth=args.earth,
+                      sun_intensity=args.sun_intensity, stars=args.stars, glints=args.glints,
+                      glint_where=args.glint_where, earth=args.earth,
                       png_level=args.png_level)
     options = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items() if k not in _RUN_ONLY}
     options["frames"] = len(R)

@@ -51,6 +51,7 @@ class SceneConfig:
     sun_intensity: float = 8.0
     stars: int = 0
     glints: int = 0
+    glint_where: str = "body"  # body | image
     earth: bool = False
     png_level: int = 1
 
@@ -147,14 +148,20 @@ class FrameRenderer:
             bg = self.background
             signal = signal + (bg * (1.0 - cover) if bg.ndim == 2 else bg * (1.0 - cover)[..., None])
         flux = cfg.emitter_flux() * cfg.sensor.exposure
-        # glints: false blobs where the sun catches an edge of the body
+        # glints: exactly N false blobs a frame, where the sun catches the body (anywhere without it)
         if cfg.glints:
-            ys, xs = np.nonzero(cover > 0.5)
-            n = int(rng.integers(0, cfg.glints + 1))
-            if len(xs) and n:
+            n = cfg.glints
+            if cfg.glint_where == "body":
+                ys, xs = np.nonzero(cover > 0.5)
+            else:
+                ys = xs = np.zeros(0, int)
+            if len(xs):
                 pick = rng.integers(0, len(xs), n)
                 uv = np.column_stack([xs[pick] + rng.uniform(-0.5, 0.5, n), ys[pick] + rng.uniform(-0.5, 0.5, n)])
-                splat(signal, uv, flux * rng.uniform(0.3, 1.0, n)[:, None] * np.ones(3), cfg.psf_sigma)
+            else:
+                H, W = cover.shape
+                uv = np.column_stack([rng.uniform(-0.5, W - 0.5, n), rng.uniform(-0.5, H - 0.5, n)])
+            splat(signal, uv, flux * rng.uniform(0.3, 1.0, n)[:, None] * np.ones(3), cfg.psf_sigma)
         st = emitter_states(cfg.camera, cfg.target, R, t, k)
         vis = st["visible"]
         if np.any(vis):

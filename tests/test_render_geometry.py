@@ -248,3 +248,23 @@ def test_splat_flux_and_colour():
     img = np.zeros((40, 50, 3), np.float64)
     splat(img, [[20.3, 17.8]], [[1.0, 0.5, 0.0]], sigma=1.3)
     assert np.allclose(img.sum(axis=(0, 1)), [1.0, 0.5, 0.0], atol=1e-6)
+
+
+def test_glints_are_exactly_n_extra_blobs():
+    cam = small("pinhole640", 0.5)
+    tg = target_from_dict({"name": "three", "emitters": [
+        {"id": "a", "position": [0.0, 0.0, 0.0]}, {"id": "b", "position": [0.2, 0.0, 0.0]},
+        {"id": "c", "position": [0.2, 0.15, 0.0]}]})
+    t = np.array([-0.1, -0.07, 1.2])
+    counts = []
+    for glints in (0, 3):
+        cfg = SceneConfig(cam, tg, np.eye(3)[None], t[None], sensor=NOISELESS, glints=glints, glint_where="image",
+                          seed=2)
+        fr = FrameRenderer(cfg)
+        try:
+            img = fr.render(0)
+        finally:
+            fr.close()
+        n, _ = cv2.connectedComponents((img > 0.02 * 65535).astype(np.uint8))
+        counts.append(n - 1)
+    assert counts == [3, 6]
