@@ -21,7 +21,8 @@
    precomputed canonical->body transform.
 4. **Disambiguation.**  The candidate with the smallest sum, over the other
    seen emitters, of the squared chord ``|b_i - unit(R P_i + t)|^2`` (the
-   angular error; ``2 - 2 cos``) is kept.
+   angular error; ``2 - 2 cos``) is kept (and re-orthonormalised: P3P on
+   near-degenerate input can return a rotation off by ~1e-5).
 5. **OLAE** (ch. V.A generalised to every seen emitter): each seen emitter is
    placed along its measured bearing at the depth nearest the P3P prediction,
    ``p'_i = (X_i . b_i) b_i``, and OLAE fits ``(R, t)`` to all of them, solved
@@ -292,6 +293,7 @@ def _pose_one_np(P, triples, f, vis, gauss_newton):
         return None
     _pose_one_np.last_ncand = ncand
     R0, t0 = best
+    R0 = _orthonormalize(R0)
     # OLAE inputs: each seen emitter along its bearing at the depth nearest the P3P prediction
     idx = np.flatnonzero(seen)
     R, t = R0, t0
@@ -348,6 +350,14 @@ def _refit_translation_np(P, b, R, t):
         return t
     tn = E.T @ np.linalg.solve(A, rhs)
     return tn if np.all(np.isfinite(tn)) else t
+
+
+def _orthonormalize(R):
+    """Gram-Schmidt on the rows (row 2 = row 0 x row 1), as the C core does with the P3P candidate."""
+    r0 = R[0] / np.sqrt(R[0] @ R[0])
+    r1 = R[1] - (R[1] @ r0) * r0
+    r1 = r1 / np.sqrt(r1 @ r1)
+    return np.stack([r0, r1, np.cross(r0, r1)])
 
 
 def _chord2(b, X):

@@ -248,3 +248,24 @@ def test_rect_target_four_coplanar():
 def test_pose_c_builds_standalone(tmp_path):
     subprocess.run(["cc", "-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-O2", "-I", CORE, "-c",
                     os.path.join(CORE, "pose.c"), "-o", str(tmp_path / "pose.o")], check=True)
+
+
+@pytest.mark.parametrize("name", ["1u", "3u", "rect"])
+def test_garbage_bearings_give_rotations_or_nan(name):
+    """Random directions (no consistent pose): every result is a proper rotation with a finite residual or NaN."""
+    T = load_target(name)
+    n = len(T)
+    rng = np.random.default_rng(17)
+    f = rng.normal(size=(3000, n, 3))
+    vis = rng.random((3000, n)) < 0.8
+    for gn in (False, True):
+        r = estimate_pose(f, T, vis, gauss_newton=gn)
+        finite = np.all(np.isfinite(r.R), axis=(-2, -1)) & np.all(np.isfinite(r.t), axis=-1)
+        np.testing.assert_array_equal(r.ok, finite)
+        assert np.all(np.isnan(r.R[~r.ok]))
+        Rk = r.R[r.ok]
+        assert np.abs(np.einsum("...ij,...kj->...ik", Rk, Rk) - np.eye(3)).max() < 1e-9
+        assert np.all(np.linalg.det(Rk) > 0)
+        assert np.all(np.isfinite(r.residual_rad[r.ok]))
+    r = estimate_pose(f[:100] * 1e300, T, vis[:100])  # the norm overflows: treated as corrupt, never garbage
+    assert not r.ok.any() and np.all(np.isnan(r.R))

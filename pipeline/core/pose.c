@@ -143,6 +143,28 @@ static int pick_candidate(const double *Pf, int n, const double *bn, const unsig
     return 1;
 }
 
+/* Gram-Schmidt on the rows of R (row 2 = row 0 x row 1): a proper rotation even if a P3P candidate
+ * came out slightly non-orthonormal (near-degenerate input); a no-op at rounding level otherwise. */
+static void orthonormalize(double R[9])
+{
+    double n0, d, n1;
+    n0 = 1.0 / sqrt(R[0] * R[0] + R[1] * R[1] + R[2] * R[2]);
+    R[0] *= n0;
+    R[1] *= n0;
+    R[2] *= n0;
+    d = R[3] * R[0] + R[4] * R[1] + R[5] * R[2];
+    R[3] -= d * R[0];
+    R[4] -= d * R[1];
+    R[5] -= d * R[2];
+    n1 = 1.0 / sqrt(R[3] * R[3] + R[4] * R[4] + R[5] * R[5]);
+    R[3] *= n1;
+    R[4] *= n1;
+    R[5] *= n1;
+    R[6] = R[1] * R[5] - R[2] * R[4];
+    R[7] = R[2] * R[3] - R[0] * R[5];
+    R[8] = R[0] * R[4] - R[1] * R[3];
+}
+
 /* Translation refit for a fixed R: t minimising sum |(I - b b^T)(R P_i + t)|^2 over the seen emitters (the
  * object-space error of Lu, Hager & Mjolsness 2000; closed form, a 3x3 solve).  OLAE ties t to the centroid
  * of the P3P-placed points (thesis ch. V.H, Fig. 21); this gives the bearings' own best t for OLAE's R.
@@ -465,6 +487,7 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
         fail_out(n, R, t, triple, residual_rad, residuals_rad);
         return 0;
     }
+    orthonormalize(R0);
     /* 5. OLAE over every seen emitter, each placed along its bearing at the depth nearest the prediction
      *    (ch. V.A), then the translation refitted for OLAE's rotation; OP_POSE_OLAE_PASSES passes, each
      *    placing the points from the previous pass's pose.  OLAE is solved relative to the last rotation
