@@ -80,8 +80,8 @@ def add_parser(subparsers) -> None:
     g.add_argument("--range-start", type=float, default=15.0, metavar="M", help="approach start range, m [15]")
     g.add_argument("--range-end", type=float, default=1.0, metavar="M", help="approach end range, m [1]")
     g.add_argument("--range", type=float, default=5.0, metavar="M", help="flyaround / tumble range, m [5]")
-    g.add_argument("--rate-deg", type=float, default=10.0, metavar="DEG_S",
-                   help="rotation rate of approach / tumble, deg/s [10]")
+    g.add_argument("--rate-deg", type=float, default=None, metavar="DEG_S",
+                   help="rotation rate, deg/s [approach 3, tumble 10]")
     g = p.add_argument_group("sensor")
     g.add_argument("--exposure", type=float, default=1.0, help="exposure multiplier on all light [1]")
     g.add_argument("--noise", type=float, default=0.5, metavar="DN",

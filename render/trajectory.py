@@ -4,10 +4,11 @@ Each returns ``(R (n,3,3), t (n,3))`` with ``X_cam = R @ X_body + t``; every pos
 is a pure function of (seed, frame index, parameters).
 
 * ``approach``: range falls linearly from ``range_start`` to ``range_end``
-  along a line of sight slightly off the optical axis, the target turning slowly;
+  along a line of sight slightly off the optical axis, the target turning slowly
+  (``rate_deg``, default 3 deg/s);
 * ``flyaround``: the camera circles the target once at ``range`` (seen as the
   target turning a full turn about an axis across the line of sight);
-* ``tumble``: the target at ``range``, tumbling about a random axis at ``rate_deg`` deg/s;
+* ``tumble``: the target at ``range``, tumbling about a random axis at ``rate_deg`` (default 10) deg/s;
 * ``random``: independent poses, range uniform in [range_end, range_start],
   the target's centre anywhere in the inner part of the image, random attitude.
 """
@@ -21,6 +22,8 @@ from pipeline.camera import Camera
 from pipeline.errors import UserError
 
 TRAJECTORIES = ("approach", "flyaround", "tumble", "random")
+#: rotation rate, deg/s, when none is given: an approach turns slowly, a tumble does not
+DEFAULT_RATE_DEG = {"approach": 3.0, "tumble": 10.0}
 
 
 def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
@@ -62,11 +65,11 @@ def _n_visible(camera, target, R, t) -> int:
 
 def make_trajectory(kind: str, n: int, camera: Camera, seed: int = 0, fps: float = 10.0,
                     range_start: float = 15.0, range_end: float = 1.0, range_: float = 5.0,
-                    rate_deg: float = 10.0, target=None) -> tuple[np.ndarray, np.ndarray]:
+                    rate_deg: float | None = None, target=None) -> tuple[np.ndarray, np.ndarray]:
     """Poses of ``n`` frames (see the module docstring).
 
     With ``target`` given, the starting attitude is the one (of 64 seeded
-    candidates) that shows the most emitters in the first frame, and random
+    candidates) that shows the most emitters over the sequence, and random
     poses are redrawn (up to 30 times) until at least 3 emitters are visible,
     so every trajectory starts out usable whatever the emitters' cones.
     """
@@ -79,19 +82,8 @@ def make_trajectory(kind: str, n: int, camera: Camera, seed: int = 0, fps: float
     time = k / fps
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x7A11]))
     R0 = random_rotation(rng)
-    t0 = {"approach": None, "flyaround": np.array([0.0, 0.0, range_]), "tumble": np.array([0.0, 0.0, range_])}
-    if target is not None and kind != "random":
-        cand = np.random.default_rng(np.random.SeedSequence([int(seed), 0x7A13]))
-        t_first = t0[kind]
-        if t_first is None:
-            b = camera.bearings(np.array([[camera.cx + 0.08 * camera.width, camera.cy - 0.05 * camera.height]]))[0]
-            t_first = b * range_start
-        best = -1
-        for _ in range(64):
-            Rc = random_rotation(cand)
-            nv = _n_visible(camera, target, Rc, t_first)
-            if nv > best:
-                best, R0 = nv, Rc
+    if rate_deg is None:
+        rate_deg = DEFAULT_RATE_DEG.get(kind, 10.0)
     if kind == "approach":
         rng_ = range_start + (range_end - range_start) * s
         # line of sight a little off the optical axis, slowly drifting
@@ -101,16 +93,28 @@ def make_trajectory(kind: str, n: int, camera: Camera, seed: int = 0, fps: float
         los /= np.linalg.norm(los, axis=1, keepdims=True)
         t = los * rng_[:, None]
         axis = _unit(rng.standard_normal(3))
-        R = rotvec_to_matrix(axis[None] * math.radians(rate_deg) * time[:, None]) @ R0
+        G = rotvec_to_matrix(axis[None] * math.radians(rate_deg) * time[:, None])
     elif kind == "flyaround":
         t = np.tile([0.0, 0.0, range_], (n, 1))
         a = rng.uniform(0, 2 * math.pi)
         axis = np.array([math.cos(a), math.sin(a), 0.0])  # across the line of sight
-        R = rotvec_to_matrix(axis[None] * 2 * math.pi * (k / n)[:, None]) @ R0
+        G = rotvec_to_matrix(axis[None] * 2 * math.pi * (k / n)[:, None])
     elif kind == "tumble":
         t = np.tile([0.0, 0.0, range_], (n, 1))
         axis = _unit(rng.standard_normal(3))
-        R = rotvec_to_matrix(axis[None] * math.radians(rate_deg) * time[:, None]) @ R0
+        G = rotvec_to_matrix(axis[None] * math.radians(rate_deg) * time[:, None])
+    if kind != "random":
+        if target is not None:
+            # the starting attitude (of 64 seeded candidates) that shows the most emitters over the sequence
+            cand = np.random.default_rng(np.random.SeedSequence([int(seed), 0x7A13]))
+            probe = np.unique(np.linspace(0, n - 1, min(n, 9)).round().astype(int))
+            best = -1
+            for _ in range(64):
+                Rc = random_rotation(cand)
+                nv = sum(_n_visible(camera, target, G[i] @ Rc, t[i]) for i in probe)
+                if nv > best:
+                    best, R0 = nv, Rc
+        return G @ R0, t
     else:  # random
         R = np.empty((n, 3, 3))
         t = np.empty((n, 3))
