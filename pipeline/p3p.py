@@ -50,8 +50,9 @@ What differs from the original paper's code (all documented in the README):
   with the distance residual written ``(l_i - l_j)^2 + l_i l_j |f_i - f_j|^2 -
   d_ij^2`` (no cancellation of range-sized squares, insensitive to the
   last-bit norm of the bearings); a candidate whose depths then miss the
-  three distance equations by more than ``1e-4`` relative, or with a depth
-  ``<= 0``, is dropped.
+  three distance equations by more than ``1e-8`` relative, or with a depth
+  ``<= 0``, is dropped (a genuine root polishes to ~1e-15; what fails is, for
+  inconsistent input, a root whose third point lies behind its bearing).
 
 Bad input gives ``n = 0``: non-finite values, bearings that are not unit
 (``| |f|^2 - 1 | > 1e-6``; bearings are *not* renormalised), bearings whose
@@ -72,7 +73,7 @@ DET_TOL = 1e-12
 #: points with |(P2-P1) x (P3-P1)| / |P2-P1| <= COLLINEAR_TOL * max(|P2-P1|, |P3-P1|) are collinear
 COLLINEAR_TOL = 1e-10
 #: a candidate whose relative distance residual exceeds this after polishing is dropped
-ACCEPT_TOL = 1e-4
+ACCEPT_TOL = 1e-8
 #: roots with |cos(theta)| > 1 + COS_TOL are dropped, the others clamped
 COS_TOL = 1e-6
 

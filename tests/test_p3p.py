@@ -396,3 +396,37 @@ def test_core_builds_standalone_c99(tmp_path):
     hdr = open(os.path.join(ROOT, "pipeline", "core", "p3p.h")).read()
     assert "Python.h" not in open(src).read() and "Python.h" not in hdr
     assert "malloc" not in open(src).read()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_random_input_never_gives_garbage(backend):
+    """Random bearings and geometry (mostly no exact solution): whatever is returned is a
+    proper rotation that maps the three points onto their rays at the right distances."""
+    rng = np.random.default_rng(12)
+    N = 20000
+    f = rng.normal(size=(N, 3, 3))
+    f /= np.linalg.norm(f, axis=-1, keepdims=True)
+    a = np.exp(rng.uniform(-3, 3, N))
+    b = np.exp(rng.uniform(-3, 3, N))
+    P = rng.normal(size=(N, 3, 3)) * np.exp(rng.uniform(-3, 3, (N, 1, 1)))
+    canon = np.zeros((N, 3, 3))
+    canon[:, 1, 0] = canon[:, 2, 0] = a
+    canon[:, 2, 1] = b
+    square = canon.copy()
+    square[:, 2, 1] = a
+    for (R, t, n), pts in [(p3p.kneip(f, P, backend=backend), P),
+                           (p3p.kneip_normalized(f, P, backend=backend), P),
+                           (p3p.kneip_orthogonal(f, a, b, backend=backend), canon),
+                           (p3p.kneip_square(f, a, backend=backend), square)]:
+        slot = np.arange(4)[None] < n[:, None]
+        assert slot.sum() > N // 4
+        Rv, tv = R[slot], t[slot]
+        pv = np.repeat(pts, n, axis=0)
+        fv = np.repeat(f, n, axis=0)
+        assert np.abs(Rv @ np.swapaxes(Rv, -1, -2) - np.eye(3)).max() < 1e-6
+        assert np.abs(np.linalg.det(Rv) - 1.0).max() < 1e-6
+        X = np.einsum("sij,skj->ski", Rv, pv) + tv[:, None]
+        depth = np.einsum("ski,ski->sk", X, fv)
+        assert np.all(depth > 0)
+        scale = np.linalg.norm(pv - pv[:, :1], axis=-1).max(-1)
+        assert np.max(np.linalg.norm(X - depth[..., None] * fv, axis=-1).max(-1) / scale) < 1e-6

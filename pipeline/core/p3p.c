@@ -19,7 +19,7 @@
  *     (needs sin(theta)^2 only: the sign of theta never matters).
  *  5. Gauss-Newton on |l_i f_i - l_j f_j|^2 = d_ij^2 in the cancellation-free
  *     form (l_i - l_j)^2 + l_i l_j |f_i - f_j|^2 (two chord steps); a candidate whose
- *     relative residual then exceeds 1e-4, or with a depth <= 0, is dropped.
+ *     relative residual then exceeds 1e-8, or with a depth <= 0, is dropped.
  *  6. pose from the camera-frame points X_i = l_i f_i: the target-frame axes
  *     in the camera are ex = (X2 - X1) / d12, ey = (X3 - X1 - p1 ex) / p2,
  *     ez = ex x ey; R = [ex ey ez] N, t = X1 - R P1.
@@ -33,7 +33,7 @@
 #define OP_UNIT_TOL 1e-6
 #define OP_DET_TOL 1e-12
 #define OP_COLLINEAR_TOL 1e-10
-#define OP_ACCEPT_TOL 1e-4
+#define OP_ACCEPT_TOL 1e-8
 #define OP_COS_TOL 1e-6
 /* polishing (the NumPy reference uses the same counts) */
 #define OP_QUARTIC_NEWTON 0
