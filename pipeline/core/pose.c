@@ -34,6 +34,7 @@ int op_pose_target_init(op_pose_target *tg, const double *P, int n, const int *i
         T->b = b[i];
         T->square = (fabs(a[i] - b[i]) <= 1e-12 * fabs(a[i]));
         T->mask = (1u << T->i) | (1u << T->j) | (1u << T->k);
+        tg->tmask[m] = T->mask;
         for (k = 0; k < 9; ++k) T->R_bc[k] = R_bc[9 * i + k];
         for (k = 0; k < 3; ++k) T->t_bc[k] = t_bc[3 * i + k];
         if (!op_orthogonal_geometry_init(&T->geo, a[i], b[i])) return 0;
@@ -417,10 +418,11 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
     }
     /* 2. best-conditioned seen triples: largest bearing-triangle area, stable order on ties */
     for (m = 0; m < tg->ntriples; ++m) {
-        const op_pose_triple *T = &tg->tr[m];
+        const op_pose_triple *T;
         double sc;
         int pos;
-        if ((T->mask & smask) != T->mask) continue;
+        if ((tg->tmask[m] & smask) != tg->tmask[m]) continue;
+        T = &tg->tr[m];
         sc = tri_score(bn + 3 * T->i, bn + 3 * T->j, bn + 3 * T->k);
         pos = ntry;
         while (pos > 0 && oscore[pos - 1] < sc) --pos;

@@ -61,6 +61,7 @@ typedef struct {
     int n;                              /* emitters */
     int ntriples;
     double P[3 * OP_POSE_MAX_POINTS];   /* body positions */
+    unsigned tmask[OP_POSE_MAX_TRIPLES];  /* tr[m].mask, packed: the per-frame scan stays in cache */
     op_pose_triple tr[OP_POSE_MAX_TRIPLES];
 } op_pose_target;
 
