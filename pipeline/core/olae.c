@@ -25,29 +25,18 @@ static int spans_plane(const double S[9])
     return (tr > 0.0) && (i2 > OLAE_COLLINEAR_TOL * tr * tr) && isfinite(tr) && isfinite(i2);
 }
 
-/* Solve in the frame with signs f (body turned by F = diag(f)); R_out = R_F F.
- * Returns |g|^2 (inf if the normal matrix is singular or anything non-finite). */
-static double solve_frame(const double A[9], const double B[9], const double C[9],
-                          const double f[3], double Rout[9])
+/* CRP least squares from S = sum s s^T and rhs = H^T y: g = (tr(S) I - S)^-1 rhs by the adjugate,
+ * R = Cayley(g).  Returns |g|^2 (inf if the normal matrix is singular or anything non-finite). */
+static double crp_solve(const double S[9], const double rhs[3], double Rout[9])
 {
-    double CF[9], S[9], M[9], rhs[3], g[3];
-    double trS, a00, a01, a02, a11, a12, a22, det, trM, gg, inv, gx, gy, gz;
-    int r, c;
-    for (r = 0; r < 3; ++r)
-        for (c = 0; c < 3; ++c) CF[3 * r + c] = C[3 * r + c] * f[c];
-    for (r = 0; r < 3; ++r)
-        for (c = 0; c < 3; ++c)
-            S[3 * r + c] = A[3 * r + c] + B[3 * r + c] * f[r] * f[c] + CF[3 * r + c] + CF[3 * c + r];
+    double M[9], g[3], trS, a00, a01, a02, a11, a12, a22, det, trM, gg, inv, gx, gy, gz;
+    int r;
     trS = S[0] + S[4] + S[8];
     /* H^T H = sum |s|^2 I - s s^T */
     for (r = 0; r < 9; ++r) M[r] = -S[r];
     M[0] += trS;
     M[4] += trS;
     M[8] += trS;
-    /* H^T y = sum (q' - Fq) x (q' + Fq) = 2 sum q' x (F q) */
-    rhs[0] = 2.0 * (CF[5] - CF[7]);
-    rhs[1] = 2.0 * (CF[6] - CF[2]);
-    rhs[2] = 2.0 * (CF[1] - CF[3]);
     /* closed-form inverse of the symmetric 3x3 normal matrix */
     a00 = M[4] * M[8] - M[5] * M[5];
     a01 = M[2] * M[5] - M[1] * M[8];
@@ -78,6 +67,42 @@ static double solve_frame(const double A[9], const double B[9], const double C[9
     Rout[6] = (2.0 * gz * gx + 2.0 * gy) * inv;
     Rout[7] = (2.0 * gz * gy - 2.0 * gx) * inv;
     Rout[8] = (1.0 - gg + 2.0 * gz * gz) * inv;
+    return gg;
+}
+
+/* Solve in the body frame itself: S = A + B + C + C^T, H^T y = 2 sum q' x q. */
+static double solve_body_frame(const double A[9], const double B[9], const double C[9], double Rout[9])
+{
+    double S[9], rhs[3];
+    S[0] = A[0] + B[0] + 2.0 * C[0];
+    S[4] = A[4] + B[4] + 2.0 * C[4];
+    S[8] = A[8] + B[8] + 2.0 * C[8];
+    S[1] = S[3] = A[1] + B[1] + C[1] + C[3];
+    S[2] = S[6] = A[2] + B[2] + C[2] + C[6];
+    S[5] = S[7] = A[5] + B[5] + C[5] + C[7];
+    rhs[0] = 2.0 * (C[5] - C[7]);
+    rhs[1] = 2.0 * (C[6] - C[2]);
+    rhs[2] = 2.0 * (C[1] - C[3]);
+    return crp_solve(S, rhs, Rout);
+}
+
+/* Solve in the frame with signs f (body turned by F = diag(f)); R_out = R_F F.
+ * Returns |g|^2 (inf if the normal matrix is singular or anything non-finite). */
+static double solve_frame(const double A[9], const double B[9], const double C[9],
+                          const double f[3], double Rout[9])
+{
+    double CF[9], S[9], rhs[3], gg;
+    int r, c;
+    for (r = 0; r < 3; ++r)
+        for (c = 0; c < 3; ++c) CF[3 * r + c] = C[3 * r + c] * f[c];
+    for (r = 0; r < 3; ++r)
+        for (c = 0; c < 3; ++c)
+            S[3 * r + c] = A[3 * r + c] + B[3 * r + c] * f[r] * f[c] + CF[3 * r + c] + CF[3 * c + r];
+    /* H^T y = sum (q' - Fq) x (q' + Fq) = 2 sum q' x (F q) */
+    rhs[0] = 2.0 * (CF[5] - CF[7]);
+    rhs[1] = 2.0 * (CF[6] - CF[2]);
+    rhs[2] = 2.0 * (CF[1] - CF[3]);
+    gg = crp_solve(S, rhs, Rout);
     for (r = 0; r < 3; ++r)
         for (c = 0; c < 3; ++c) Rout[3 * r + c] *= f[c];
     return gg;
@@ -88,7 +113,8 @@ int op_olae_from_moments(const double A_in[9], const double B[9], const double C
                          double R[9], double t[3])
 {
     static const double frames[4][3] = {{1, 1, 1}, {1, -1, -1}, {-1, 1, -1}, {-1, -1, 1}};
-    double A[9], C[9], Rf[9], Rbest[9], best, gg;
+    double Ar[9], Cr[9], Rf[9], Rbest[9], best, gg;
+    const double *A = A_in, *C = C_in;
     int r, c, k, m;
     if (!spans_plane(B) || !spans_plane(A_in)) {
         op_olae_nan(R, t);
@@ -100,18 +126,15 @@ int op_olae_from_moments(const double A_in[9], const double B[9], const double C
         for (r = 0; r < 3; ++r)
             for (c = 0; c < 3; ++c) {
                 T[3 * r + c] = R0[r] * A_in[c] + R0[3 + r] * A_in[3 + c] + R0[6 + r] * A_in[6 + c];
-                C[3 * r + c] = R0[r] * C_in[c] + R0[3 + r] * C_in[3 + c] + R0[6 + r] * C_in[6 + c];
+                Cr[3 * r + c] = R0[r] * C_in[c] + R0[3 + r] * C_in[3 + c] + R0[6 + r] * C_in[6 + c];
             }
         for (r = 0; r < 3; ++r)
             for (c = 0; c < 3; ++c)
-                A[3 * r + c] = T[3 * r] * R0[c] + T[3 * r + 1] * R0[3 + c] + T[3 * r + 2] * R0[6 + c];
-    } else {
-        for (k = 0; k < 9; ++k) {
-            A[k] = A_in[k];
-            C[k] = C_in[k];
-        }
+                Ar[3 * r + c] = T[3 * r] * R0[c] + T[3 * r + 1] * R0[3 + c] + T[3 * r + 2] * R0[6 + c];
+        A = Ar;
+        C = Cr;
     }
-    best = solve_frame(A, B, C, frames[0], Rbest);
+    best = solve_body_frame(A, B, C, Rbest);
     if (!(best <= OLAE_GG_SWITCH)) {
         for (m = 1; m < 4; ++m) {
             gg = solve_frame(A, B, C, frames[m], Rf);
