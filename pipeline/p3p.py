@@ -380,6 +380,7 @@ def _polish_depths(lam, ok, fr, d2, iterations=None):
     D12, D23, D13 = d2[:, 0:1], d2[:, 1:2], d2[:, 2:3]
     if iterations is None:
         iterations = GN_ITERATIONS
+
     def half_residuals(lam):
         l1, l2, l3 = lam[..., 0], lam[..., 1], lam[..., 2]
         return (0.5 * ((l1 - l2) ** 2 + l1 * l2 * g12 - D12),
