@@ -894,6 +894,7 @@ def run_noise(cfg: Config, prog: Progress) -> dict:
     per_method = {m: {"speed": [], "rot_deg": [], "pos": [], "ns": [], "fail": 0, "n": 0, "skipped": 0,
                       "errors": {}} for m in NOISE_METHODS}
     pair = {"olae": [], "gn": [], "sq": [], "gn_sq": []}
+    case_scores: list = []  # per case: method -> SPEED score (successes only)
     n_vis = []
     n_cone = []
     c_loop: dict = {}
@@ -987,6 +988,7 @@ def run_noise(cfg: Config, prog: Progress) -> dict:
                 sp_case[m] = vals["speed"]
                 for k in ("speed", "rot_deg", "pos"):
                     pm[k].append(vals[k])
+            case_scores.append(sp_case)
             if "P3P + OLAE" in sp_case and "P3P + OLAE + GN" in sp_case:
                 pair["olae"].append(sp_case["P3P + OLAE"])
                 pair["gn"].append(sp_case["P3P + OLAE + GN"])
@@ -1023,6 +1025,15 @@ def run_noise(cfg: Config, prog: Progress) -> dict:
             tot = max(1, sum(n for _, _, n in c_loop[m]))
             out["summary"][m]["c_loop_ns_per_estimate"] = sum(w * n for w, _, n in c_loop[m]) / tot
             out["summary"][m]["c_loop_cpu_ns_per_estimate"] = sum(c * n for _, c, n in c_loop[m]) / tot
+    # the fair comparison: the cases that every all-points method solved (IPPE_SQUARE needs a square face)
+    core = [m for m in NOISE_METHODS if m != "cv2 IPPE_SQUARE (square face)"]
+    common = [c for c in case_scores if all(m in c for m in core)]
+    out["common_cases"] = len(common)
+    for m in NOISE_METHODS:
+        vals = [c[m] for c in common if m in c]
+        out["summary"][m]["common_cases"] = len(vals)
+        out["summary"][m]["median_speed_common"] = float(np.median(vals)) if vals else None
+        out["summary"][m]["mean_speed_common"] = float(np.mean(vals)) if vals else None
     if pair["olae"]:
         o, g = np.array(pair["olae"]), np.array(pair["gn"])
         out["gn_vs_olae"] = {"cases": int(o.size), "gn_better_fraction": float(np.mean(g < o)),
@@ -1052,6 +1063,7 @@ def noise_tables(nz: dict, cfg_head_range: float, cfg_head_sigma: float, md: boo
     for m, s in nz["summary"].items():
         rows.append([m, s["estimates"], s["failures"], s["not_applicable"], _fmt(s["median_rot_deg"]),
                      _fmt(s["median_pos"]), _fmt(s["median_speed"]), _fmt(s["mean_speed"]),
+                     _fmt(s.get("median_speed_common")), _fmt(s.get("mean_speed_common")),
                      _fmt(s["median_ns_per_estimate"] / 1000 if s["median_ns_per_estimate"] else None, ".1f"),
                      (f"{s['c_loop_ns_per_estimate'] / 1000:.2f} / {s['c_loop_cpu_ns_per_estimate'] / 1000:.2f}"
                       if s.get("c_loop_ns_per_estimate") else "")])
@@ -1059,7 +1071,7 @@ def noise_tables(nz: dict, cfg_head_range: float, cfg_head_sigma: float, md: boo
                  f"(sigma {nz['sigmas_px']} px, range {nz['ranges_m']} m, {', '.join(nz['targets'])}, "
                  f"{nz['attitudes']} attitudes)" + ("**" if md else "") + "\n")
     parts.append(tab(["method", "estimates", "fail", "n/a", "med rot deg", "med pos/range", "med SPEED",
-                      "mean SPEED", "us/call (Python)", "us/estimate C loop (wall / cpu)"], rows))
+                      "mean SPEED", f"med SPEED common ({nz.get('common_cases', 0)})", "mean SPEED common", "us/call (Python)", "us/estimate C loop (wall / cpu)"], rows))
     # headline: vs noise at a fixed range, vs range at a fixed sigma
     rng_h = cfg_head_range if cfg_head_range in nz["ranges_m"] else nz["ranges_m"][len(nz["ranges_m"]) // 2]
     sg_h = cfg_head_sigma if cfg_head_sigma in nz["sigmas_px"] else nz["sigmas_px"][len(nz["sigmas_px"]) // 2]
@@ -1078,7 +1090,9 @@ def noise_tables(nz: dict, cfg_head_range: float, cfg_head_sigma: float, md: boo
             heads = ["method"] + [str(k[1] if "sigma (px)" in label else k[0]) for k in keys]
             parts.append("\n" + ("**" + label + "**\n" if md else label + "\n"))
             parts.append(tab(heads, rows))
-    notes = []
+    notes = ["Columns 'common': over the cases that every method except IPPE_SQUARE solved (IPPE_SQUARE: those of "
+             "them with a whole square face in view), the fair comparison; the other columns are over each "
+             "method's own successes."]
     for m, s in nz["summary"].items():
         for msg, cnt in s.get("opencv_errors", {}).items():
             notes.append(f"{m}: {cnt} estimates refused: {msg}")

@@ -98,6 +98,10 @@ def test_quick_time_and_noise_sections_are_complete(quick_report):
     # our pipeline and SQPNP run on every case with >= 4 visible emitters
     assert nz["summary"]["P3P + OLAE"]["estimates"] == nz["summary"]["cv2 SQPNP (all visible)"]["estimates"]
     assert nz["summary"]["P3P + OLAE"]["failures"] == 0
+    # ch. V.H: Gauss-Newton on the bearing error is no worse than P3P + OLAE, and no worse than P3P alone
+    assert nz["common_cases"] > 0
+    med = {m: s["median_speed_common"] for m, s in nz["summary"].items()}
+    assert med["P3P + OLAE + GN"] <= 1.05 * med["P3P + OLAE"] <= 1.05 * 1.05 * med["P3P + 4th point"]
     pose = rep["pose"]["rows"]
     assert [r["visible"] for r in pose] == [4, 7]
     for r in pose:
