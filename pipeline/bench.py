@@ -1375,6 +1375,64 @@ def _clean(o):
     return o
 
 
+def headline(report: dict) -> list[str]:
+    """The few numbers a README quotes."""
+    out = []
+    acc = report.get("accuracy")
+    if acc:
+        for u in (1, 3):
+            r = next((r for r in acc["rows"] if r["u"] == u and r["solver"] == "kneip_orthogonal"
+                      and r["subset"] == "all"), None)
+            if r:
+                th = THESIS_ACCURACY[u]["kneip"]
+                out.append(f"P3P accuracy u={u} (kneip_orthogonal, {r['trials']} trials): {r['misses']} misses, "
+                           f"median {r['median']:.3g}, max {r['max']:.3g} (thesis Kneip: median "
+                           f"{th['median']:.3g}, max {th['max']:.3g})")
+    tm = report.get("time")
+    if tm:
+        b = tm["p3p"].get("3", {}).get("batch")
+        if b:
+            n = b["kneip_normalized"]
+            out.append(f"P3P time, {b.get('size')} distinct problems, u=3, thread CPU (wall) ns: kneip "
+                       f"{b['kneip']['cpu_ns']:.0f} ({b['kneip']['ns']:.0f}), normalized {n['cpu_ns']:.0f} "
+                       f"({n['ns']:.0f}), orthogonal {b['kneip_orthogonal']['cpu_ns']:.0f} "
+                       f"({b['kneip_orthogonal']['ns']:.0f}); orthogonal/kneip "
+                       f"{b['kneip_orthogonal']['cpu_ns'] / b['kneip']['cpu_ns']:.2f} (target 0.5, thesis 0.53); "
+                       f"orthogonal vs normalized -{_pct_reduction(n['cpu_ns'], b['kneip_orthogonal']['cpu_ns']):.1f} %"
+                       f" (thesis -42.0 %)")
+        ol = tm["olae"].get("rect u=3", {}).get("100_problems")
+        if ol:
+            g, t_ = ol["olae"], ol["olae_tailored"]
+            out.append(f"OLAE time, 100 problems, rect u=3, thread CPU (wall) ns: general {g['cpu_ns']:.0f} "
+                       f"({g['ns']:.0f}), tailored {t_['cpu_ns']:.0f} ({t_['ns']:.0f}); tailored/general "
+                       f"{t_['cpu_ns'] / g['cpu_ns']:.2f} (target 0.9, thesis 0.91)")
+    nz = report.get("noise")
+    if nz and nz.get("common_cases"):
+        sm = nz["summary"]
+        keys = ["P3P + 4th point", "P3P + OLAE", "P3P + OLAE + GN", "cv2 AP3P (4 pts)", "cv2 SQPNP (all visible)",
+                "cv2 ITERATIVE (all visible)"]
+        out.append(f"Noise study, median SPEED score over the {nz['common_cases']} cases all methods solved: " +
+                   ", ".join(f"{k} {sm[k]['median_speed_common']:.3g}" for k in keys
+                             if sm[k].get("median_speed_common") is not None))
+        g = nz.get("gn_vs_olae")
+        if g:
+            out.append(f"Gauss-Newton beats P3P + OLAE in {100 * g['gn_better_fraction']:.0f} % of cases "
+                       f"(median SPEED ratio {g['median_speed_ratio_gn_over_olae']:.2f}); GN/SQPNP median ratio "
+                       f"{nz.get('gn_vs_sqpnp', {}).get('median_speed_ratio_gn_over_sqpnp', float('nan')):.3f}")
+    ps = report.get("pose")
+    if ps:
+        parts = []
+        for r in ps["rows"]:
+            if "estimate_pose C loop cpu ns/frame" in r:
+                parts.append(f"{r['visible']} emitters {r['estimate_pose C loop cpu ns/frame']:.0f} ns/frame in C, "
+                             f"{r['estimate_pose per call ns'] / 1000:.1f} us per call from Python")
+        if parts:
+            ap3p = next((r.get("cv2.solvePnP AP3P per call ns") for r in ps["rows"] if r["visible"] == 4), None)
+            out.append("estimate_pose: " + "; ".join(parts) +
+                       (f" (cv2.solvePnP AP3P: {ap3p / 1000:.1f} us per call)" if ap3p else ""))
+    return out
+
+
 def render_text(report: dict, md: bool = False) -> str:
     h = (lambda s: f"\n## {s}\n") if md else (lambda s: f"\n=== {s} ===")
     parts = []
@@ -1410,6 +1468,10 @@ def render_text(report: dict, md: bool = False) -> str:
     if "pose" in report:
         parts.append(h("Pose stage end to end"))
         parts.append(pose_table(report["pose"], md))
+    lines = headline(report)
+    if lines:
+        parts.append(h("Headline"))
+        parts.append("\n".join(("- " if md else "") + ln for ln in lines))
     return "\n".join(parts) + "\n"
 
 
@@ -1510,6 +1572,7 @@ def run(args) -> int:
         finally:
             prog.close()
         report["wall_s"] = time.perf_counter() - t_start
+        report["headline"] = headline(report)
         try:
             report["loadavg_at_end"] = [round(x, 2) for x in os.getloadavg()]
         except OSError:
