@@ -41,6 +41,7 @@ def test_quick_run_writes_files_that_parse(quick_report):
             assert fh.read(8) == PNG_MAGIC
     rep = json.loads((quick_report / "report.json").read_text())
     assert rep["parts"] == list(bench.PARTS)
+    assert len(rep["headline"]) >= 6 and any("estimate_pose" in h for h in rep["headline"])
     assert rep["config"]["seed"] == 0 and rep["config"]["quick"] is True
     m = rep["machine"]
     assert m["cores"] >= 1 and m["cpu"] and m["versions"]["numpy"] and m["versions"]["cv2"]
