@@ -19,7 +19,9 @@ from .errors import UserError
 COMMAND_MODULES = [
     "pipeline.demo",
     "pipeline.bench",
+    "calib.cli",
     "render.cli",
+    "pipeline.track",
 ]
 
 

@@ -55,11 +55,11 @@ class LabelConfig:
     colour_tol: largest distance between a blob's and an emitter's normalised colour (0..~1.4).
     """
 
-    gate_px: float = 2.5
+    gate_px: float = 1.5
     max_search_blobs: int = 10
     stages: tuple = (6, 10)
     min_inliers: int = 4
-    colour_tol: float = 0.35
+    colour_tol: float = 0.5
 
 
 @dataclass
@@ -387,12 +387,13 @@ def _search_stage(target, camera, P, xy_all, bearings, comp, m, skip_below, gate
     d2 = np.where(comp.T[None], d2, np.inf)
     j = np.argmin(d2, axis=2)
     dmin = np.take_along_axis(d2, j[..., None], axis=2)[..., 0]
-    matched = dmin < gate * gate
+    vis = expected_visible(target, Rh, th, None, frame_index)
+    # an emitter the hypothesis says is hidden (cone, body) cannot explain a blob
+    matched = (dmin < gate * gate) & vis
     tag = np.where(matched, j, -1 - np.arange(N)[None, :])
     srt = np.sort(tag, axis=1)
     dup = ((srt[:, 1:] == srt[:, :-1]) & (srt[:, 1:] >= 0)).sum(axis=1)
     inl = matched.sum(axis=1) - dup
-    vis = expected_visible(target, Rh, th, None, frame_index)
     missing = (vis & ~matched).sum(axis=1)
     with np.errstate(invalid="ignore"):
         rms = np.sqrt(np.where(matched, dmin, 0).sum(axis=1) / np.maximum(matched.sum(axis=1), 1))

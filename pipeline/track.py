@@ -47,11 +47,12 @@ __all__ = ["TrackConfig", "Tracker", "FrameResult", "run_track", "add_parser"]
 class TrackConfig:
     detect: DetectConfig = field(default_factory=DetectConfig)
     label: LabelConfig = field(default_factory=LabelConfig)
-    gauss_newton: bool = False
+    gauss_newton: bool = True
     window_px: float = 8.0  # half-size of the search window around a predicted emitter
     track_gate_px: float = 3.0  # association gate around a predicted emitter
-    reject_px: float = 2.0  # a trusted pose reprojects every labelled emitter within this
+    reject_px: float = 1.0  # a trusted pose reprojects every labelled emitter within this
     max_coast: int = 2  # frames without a pose the prediction is trusted for
+    basin_ratio: float = 2.0  # keep the predicted pose's basin unless its fit costs more than this x the best
 
 
 @dataclass
@@ -144,7 +145,7 @@ class Tracker:
             t_det, t_lab = t1 - t0, t2 - t1
             if (blob_of >= 0).sum() >= cfg.label.min_inliers:
                 bear = self.camera.bearings(blobs.uv)
-                res = self._solve(blobs, bear, blob_of, "track", comp)
+                res = self._solve(blobs, bear, blob_of, "track", comp, pred)
                 res.detect_us, res.label_us = t_det * 1e6, t_lab * 1e6
                 res.solve_us = (time.perf_counter() - t2) * 1e6
                 if not res.ok:
@@ -184,7 +185,7 @@ class Tracker:
         if (lab.blob_of >= 0).sum() < cfg.label.min_inliers:
             return FrameResult("no_labels", blobs, lab.blob_of, hypotheses=lab.hypotheses,
                                label_us=(t1 - t0) * 1e6)
-        res = self._solve(blobs, bear, lab.blob_of, method, comp)
+        res = self._solve(blobs, bear, lab.blob_of, method, comp, prior)
         res.hypotheses = lab.hypotheses
         res.label_us = (t1 - t0) * 1e6
         res.solve_us = (time.perf_counter() - t1) * 1e6
@@ -195,7 +196,22 @@ class Tracker:
                 self.ambiguous = False
         return res
 
-    def _solve(self, blobs: Blobs, bear: np.ndarray, blob_of: np.ndarray, method: str, comp) -> FrameResult:
+    def _prefer_prior_basin(self, b, m, R, t, prior):
+        """Few, nearly coplanar emitters seen small have two poses that fit about equally (the planar
+        flip).  Refine from the predicted pose too and keep that basin unless its fit is clearly worse
+        (cost more than ``basin_ratio`` times the other): the motion model breaks the tie."""
+        from .solve import _gauss_newton_np, _gn_cost
+
+        P = self.target.positions[m]
+        c1 = _gn_cost(P, b, R, t)
+        R2, t2 = _gauss_newton_np(P, b, np.asarray(prior[0], float), np.asarray(prior[1], float))
+        c2 = _gn_cost(P, b, R2, t2)
+        if np.isfinite(c2) and c2 <= self.cfg.basin_ratio * c1:
+            return R2, t2
+        return R, t
+
+    def _solve(self, blobs: Blobs, bear: np.ndarray, blob_of: np.ndarray, method: str, comp,
+               prior=None) -> FrameResult:
         """estimate_pose on the labelled bearings, reprojection check, one outlier drop, and a final
         re-association of all blobs at the solved pose (picks up emitters the first labels missed)."""
         from .solve import estimate_pose
@@ -217,6 +233,8 @@ class Tracker:
             if not bool(pr.ok):
                 return FrameResult("rejected", blobs, blob_of, method=method)
             R, t = np.asarray(pr.R), np.asarray(pr.t)
+            if prior is not None and cfg.gauss_newton and cfg.basin_ratio > 0:
+                R, t = self._prefer_prior_basin(b[m], m, R, t, prior)
             uvp = self.camera.project(self.target.positions @ R.T + t)
             err = np.full(N, np.nan)
             err[m] = np.linalg.norm(uvp[m] - blobs.uv[blob_of[m]], axis=1)
@@ -281,8 +299,8 @@ def add_parser(subparsers) -> None:
         description="Find the target's pose in every frame of SOURCE: bright-spot detection, labelling "
                     "(prediction, identity codes, geometric search with the tailored P3P), pose "
                     "(P3P + OLAE), with OpenCV's AP3P on the same points for comparison. Writes "
-                    "poses.tum, ap3p.tum, frames.csv, detections.csv, report.json/md and plots to --out.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                    "poses.tum, ap3p.tum, frames.csv, detections.csv, report.json/md and plots to --out. "
+                    "Exit status: 0 poses found, 1 no pose in any frame, 2 bad input, 130 interrupted.")
     p.add_argument("source", metavar="SOURCE",
                    help="sequence folder (frames/, camera.yaml, target.yaml), a quoted glob of images, or a video")
     p.add_argument("--out", metavar="DIR", help="output folder (default: SOURCE/track/)")
@@ -290,17 +308,19 @@ def add_parser(subparsers) -> None:
     p.add_argument("--target", metavar="PRESET|FILE", help="target preset or YAML (overrides the folder's)")
     p.add_argument("--fps", type=float, help="frame rate for timestamps when there is no groundtruth.tum "
                                              "(default: the video's, else 10)")
-    p.add_argument("--gauss-newton", action="store_true", help="finish every pose with Gauss-Newton on the "
-                                                                "bearing error (optimal, slower)")
+    p.add_argument("--no-gauss-newton", dest="gauss_newton", action="store_false",
+                   help="stop at P3P + OLAE: skip the Gauss-Newton finish on the bearing error (the finish is "
+                        "the maximum-likelihood pose, worth it when emitters are few)")
+    p.add_argument("--gauss-newton", dest="gauss_newton", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--overlay", action="store_true", help="write annotated frames to OUT/overlay/")
     p.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
-    p.add_argument("--window", type=float, default=8.0, metavar="PX", help="tracking window half-size")
-    p.add_argument("--gate", type=float, default=2.5, metavar="PX",
-                   help="labelling gate: a hypothesis explains a blob within this distance")
+    p.add_argument("--window", type=float, default=8.0, metavar="PX", help="tracking window half-size [8]")
+    p.add_argument("--gate", type=float, default=1.5, metavar="PX",
+                   help="labelling gate: a hypothesis explains a blob within this distance [1.5]")
     p.add_argument("--max-search-blobs", type=int, default=10, metavar="N",
-                   help="geometric search uses the N brightest blobs (bounds the search: N(N-1)(N-2) triples)")
+                   help="geometric search uses the N brightest blobs (bounds the search: N(N-1)(N-2) triples) [10]")
     p.add_argument("--threshold-sigma", type=float, default=6.0, metavar="K",
-                   help="detection threshold: background + K x noise")
+                   help="detection threshold: background + K x noise [6]")
     p.add_argument("--no-ap3p", action="store_true", help="skip the OpenCV AP3P comparison")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(func=run_track)

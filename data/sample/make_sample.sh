@@ -16,5 +16,6 @@ ems = [Emitter(e.id, e.position, e.normal, e.half_angle_deg,
 Target("3u-rgb", ems, box=t.box).save(sys.argv[1])
 PY
 orthopose render "$OUT" --target "$TGT" --camera lowcost640 --size 640x480 --trajectory approach \
-    --range-start 15 --range-end 1 --frames 80 --fps 10 --sun-intensity 2 --seed 7 --quiet
+    --range-start 15 --range-end 1 --frames 40 --fps 5 \
+    --sun-intensity 1 --exposure 0.5 --emitter-peak 1.2 --seed 20 --png-level 9 --quiet
 rm -f "$TGT"
