@@ -19,7 +19,6 @@ from .errors import UserError
 COMMAND_MODULES = [
     "pipeline.demo",
     "pipeline.bench",
-    "calib.cli",
     "render.cli",
     "pipeline.track",
 ]
