@@ -106,6 +106,8 @@ def _corpus_files():
     out = []
     if os.path.isdir(CORPUS):
         for reader in sorted(os.listdir(CORPUS)):
+            if reader == "core":  # C inputs: replayed by the sanitizer fuzz smoke below
+                continue
             for f in sorted(os.listdir(os.path.join(CORPUS, reader))):
                 out.append(pytest.param(reader, os.path.join(CORPUS, reader, f), id=f"{reader}/{f}"))
     return out
@@ -211,3 +213,122 @@ def test_tum_long_bad_line_gives_a_short_message(tmp_path):
     with pytest.raises(UserError) as exc:
         read_tum(_write(tmp_path, "x" * 1_000_000 + " 1 2 3 4 5 6 7\n", "a.tum"))
     assert len(str(exc.value)) < 300
+
+
+# ---------------------------------------------------------------- C core under AddressSanitizer + UBSan
+
+import re  # noqa: E402
+import shutil  # noqa: E402
+import subprocess  # noqa: E402
+
+ROOT = os.path.dirname(HERE)
+CORE = os.path.join(ROOT, "pipeline", "core")
+FUZZ = os.path.join(HERE, "fuzz")
+CORE_SOURCES = [os.path.join(CORE, f) for f in ("p3p.c", "olae.c", "pose.c")]
+SAN_FLAGS = ["-std=c99", "-O1", "-g", "-fno-omit-frame-pointer", "-fsanitize=address,undefined,float-cast-overflow",
+             "-fno-sanitize-recover=all", "-Wall", "-Wextra"]
+SAN_ENV = {**os.environ, "ASAN_OPTIONS": "abort_on_error=1:detect_leaks=1",
+           "UBSAN_OPTIONS": "abort_on_error=1:print_stacktrace=1"}
+#: generated inputs of the CI smoke (about 10-30 s under the sanitizers on 2 busy cores)
+C_SMOKE_INPUTS = 150_000
+C_SMOKE_SEED = 6
+SANITIZER_MARKS = ("AddressSanitizer", "runtime error:", "LeakSanitizer", "UndefinedBehaviorSanitizer")
+
+
+def _cc():
+    return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc") or shutil.which("clang")
+
+
+@pytest.fixture(scope="module")
+def san_build(tmp_path_factory):
+    """The sanitizer builds of the known-answer driver and the fuzzer (skip when no compiler/runtime)."""
+    cc = _cc()
+    if not cc or not all(os.path.exists(s) for s in CORE_SOURCES):
+        pytest.skip("no C compiler, or the C core is not there")
+    out = tmp_path_factory.mktemp("san")
+    probe = out / "probe.c"
+    probe.write_text("int main(void) { return 0; }\n")
+    r = subprocess.run([cc, *SAN_FLAGS, "-o", str(out / "probe"), str(probe)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"{cc} cannot build with -fsanitize=address,undefined here: {r.stderr[:200]}")
+    exes = {}
+    for name, srcs in {"core_known": ["core_known.c", "core_fuzz.c"], "core_fuzz": ["core_fuzz.c", "core_fuzz_main.c"]}.items():
+        exe = str(out / name)
+        r = subprocess.run([cc, *SAN_FLAGS, "-o", exe, *[os.path.join(FUZZ, s) for s in srcs], *CORE_SOURCES, "-lm"],
+                           capture_output=True, text=True)
+        assert r.returncode == 0, f"sanitizer build of {name} failed:\n{r.stderr}"
+        exes[name] = exe
+    return exes
+
+
+def _no_sanitizer_report(r):
+    for mark in SANITIZER_MARKS:
+        assert mark not in r.stderr, f"sanitizer report:\n{r.stderr[-4000:]}"
+    assert r.returncode >= 0, f"killed by signal {-r.returncode}:\n{r.stderr[-4000:]}"
+
+
+def test_core_known_answers_under_sanitizers(san_build):
+    r = subprocess.run([san_build["core_known"]], capture_output=True, text=True, env=SAN_ENV, timeout=300)
+    _no_sanitizer_report(r)
+    assert r.returncode == 0 and "0 failed" in r.stdout, r.stdout + r.stderr
+
+
+@pytest.fixture(scope="module")
+def c_smoke(san_build):
+    """One sanitizer fuzz run: the checked-in corpus, then C_SMOKE_INPUTS generated inputs, violations counted."""
+    corpus = sorted(os.path.join(CORPUS, "core", f) for f in os.listdir(os.path.join(CORPUS, "core")))
+    r = subprocess.run([san_build["core_fuzz"], "--survey", str(C_SMOKE_INPUTS), str(C_SMOKE_SEED), *corpus],
+                       capture_output=True, text=True, env=SAN_ENV, timeout=900)
+    violations = {}
+    for m in re.finditer(r"^VIOLATIONS (\d+) x (\w+): (.*?) \(first", r.stdout, re.M):
+        violations[(m.group(2), m.group(3))] = int(m.group(1))
+    return r, violations, len(corpus)
+
+
+def test_core_fuzz_smoke_no_crash_no_sanitizer_report(c_smoke):
+    r, _, ncorpus = c_smoke
+    _no_sanitizer_report(r)
+    assert r.returncode in (0, 1), r.stdout + r.stderr[-3000:]
+    assert f"corpus files replayed {ncorpus}, inputs generated {C_SMOKE_INPUTS}" in r.stdout, r.stdout
+
+
+def test_core_fuzz_smoke_olae_and_pose_invariants(c_smoke):
+    """OLAE and the pose stage: orthonormal R, finite t, documented failure values, bounded counts."""
+    _, violations, _ = c_smoke
+    bad = {k: v for k, v in violations.items() if not k[0].startswith("op_p3p")}
+    assert not bad, bad
+
+
+@pytest.mark.xfail(strict=True, reason="finding (issue #6, reported to the P3P owner): the P3P entry points return "
+                   "rotations far from orthonormal (up to |R R^T - I| ~ 1e9) for near-collinear points, narrow-field "
+                   "small targets and bearings non-unit within the 1e-6 tolerance, and an infinite translation for "
+                   "a = 1e308 (square); repros in tests/corpus/core/p3p-*.bin")
+def test_core_fuzz_smoke_p3p_invariants(c_smoke):
+    _, violations, _ = c_smoke
+    bad = {k: v for k, v in violations.items() if k[0].startswith("op_p3p")}
+    assert not bad, bad
+
+
+def _clang():
+    for c in ("clang", "clang-19", "clang-16", "clang-15", "clang-14"):
+        if shutil.which(c):
+            return shutil.which(c)
+    return None
+
+
+def test_core_libfuzzer_smoke(tmp_path):
+    clang = _clang()
+    if not clang or not all(os.path.exists(s) for s in CORE_SOURCES):
+        pytest.skip("clang (libFuzzer) not installed: the gcc fuzzer above is the CI check")
+    exe = str(tmp_path / "core_libfuzzer")
+    r = subprocess.run([clang, "-g", "-O1", "-fsanitize=fuzzer,address,undefined,float-cast-overflow",
+                        "-fno-sanitize-recover=all", "-DOP_LIBFUZZER", "-o", exe, os.path.join(FUZZ, "core_fuzz.c"),
+                        *CORE_SOURCES, "-lm"], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"clang cannot link libFuzzer here: {r.stderr[:300]}")
+    work = tmp_path / "corpus"
+    work.mkdir()
+    r = subprocess.run([exe, "-runs=20000", "-max_len=1672", "-seed=6", str(work), os.path.join(CORPUS, "core")],
+                       capture_output=True, text=True, env={**SAN_ENV, "OP_FUZZ_SURVEY": "1"}, timeout=600)
+    _no_sanitizer_report(r)
+    assert r.returncode == 0 and "Done 20000 runs" in r.stderr, r.stderr[-3000:]
