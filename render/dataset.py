@@ -307,6 +307,11 @@ def render_frames(cfg: SceneConfig, out_dir: str, frames, jobs: int = 1, resume:
 
             fork_ok = sys.platform.startswith("linux") and not gl.context_created
             ctx = mp.get_context("fork" if fork_ok else "spawn")
+            if fork_ok:  # done once here, inherited by every worker
+                from .scene import distortion_map
+
+                gl.import_pyrender()
+                distortion_map(cfg.camera)
             with ctx.Pool(min(jobs, len(todo)), initializer=_init_worker, initargs=(cfg, frames_dir)) as pool:
                 for _ in pool.imap_unordered(_render_one, todo, chunksize=1):
                     bar.update(1)

@@ -66,6 +66,60 @@ def _look_pose(direction: np.ndarray) -> np.ndarray:
 _LINEAR_LUT = ((np.arange(256, dtype=np.float64) / 255.0) ** 2.2).astype(np.float32)
 
 
+def _cubic_upsample(g: np.ndarray, step: int, n: int, axis: int) -> np.ndarray:
+    """Catmull-Rom interpolation along ``axis`` of samples ``g`` at ``-step, 0, step, ...`` onto ``0..n-1``."""
+    j = np.arange(n) + step
+    i, f = j // step, (j % step) / step
+    w = np.stack([((-f + 2) * f - 1) * f / 2, ((3 * f - 5) * f * f + 2) / 2,
+                  ((-3 * f + 4) * f + 1) * f / 2, (f - 1) * f * f / 2])  # (4, n)
+    g = np.moveaxis(g, axis, -1)
+    out = sum(g[..., i + m - 1] * w[m] for m in range(4))
+    return np.moveaxis(out, -1, axis)
+
+
+def _undistorted_grid(camera: Camera, step: int = 4, tol_px: float = 0.005) -> np.ndarray:
+    """Undistorted normalised coordinates of every pixel, ``(H, W, 2)`` (NaN where undefined).
+
+    Exact on a grid every ``step`` pixels, Catmull-Rom in between; checked
+    against the exact inverse on a fixed sample of pixels, and computed exactly
+    everywhere if the interpolation is off by more than ``tol_px`` there.
+    """
+    W, H = camera.width, camera.height
+
+    def exact():
+        uu, vv = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
+        return camera.undistort_normalized(np.stack([uu, vv], axis=-1))
+
+    if W * H <= 320 * 240:
+        return exact()
+    gu = np.arange(-step, W + 3 * step, step, dtype=float)
+    gv = np.arange(-step, H + 3 * step, step, dtype=float)
+    gxy = camera.undistort_normalized(np.stack(np.meshgrid(gu, gv), axis=-1))  # (Hc, Wc, 2)
+    out = _cubic_upsample(_cubic_upsample(gxy, step, W, axis=1), step, H, axis=0)
+    rng = np.random.default_rng(0)
+    su, sv = rng.integers(0, W, 4000), rng.integers(0, H, 4000)
+    ref = camera.undistort_normalized(np.column_stack([su, sv]).astype(float))
+    got = out[sv, su]
+    fin = np.isfinite(ref).all(axis=1)
+    if not fin.all() or not np.isfinite(got).all():
+        return exact()  # undefined regions: no interpolation across them
+    err = np.abs(got - ref) * np.array([camera.fx, camera.fy])
+    if np.max(err) > tol_px:
+        return exact()
+    return out
+
+
+_MAPS: dict = {}
+
+
+def distortion_map(camera: Camera) -> "DistortionMap":
+    """DistortionMap of a camera, computed once per process (forked workers inherit the parent's)."""
+    key = (camera.K.tobytes(), camera.dist.tobytes(), camera.width, camera.height, camera.model)
+    if key not in _MAPS:
+        _MAPS[key] = DistortionMap(camera)
+    return _MAPS[key]
+
+
 class DistortionMap:
     """Pinhole render camera with a margin + the remap from it to the distorted camera.
 
@@ -81,8 +135,7 @@ class DistortionMap:
             self.K_pin, self.size = camera.K.copy(), (W, H)
             self.map_x = self.map_y = None
             return
-        uu, vv = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
-        xy = camera.undistort_normalized(np.stack([uu, vv], axis=-1))
+        xy = _undistorted_grid(camera)
         ok = np.all(np.isfinite(xy), axis=-1)
         x, y = xy[..., 0], xy[..., 1]
         # pinhole focal: the camera's, reduced if the margin would exceed max_scale x the image
@@ -132,7 +185,7 @@ class BodyRenderer:
                  ambient: float = 0.03, znear: float = 0.01, zfar: float = 1e4):
         pyrender = import_pyrender()
         self.camera = camera
-        self.dmap = DistortionMap(camera)
+        self.dmap = distortion_map(camera)
         Kp = self.dmap.K_pin
         Wp, Hp = self.dmap.size
         self.scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[ambient] * 3)

@@ -268,3 +268,15 @@ def test_glints_are_exactly_n_extra_blobs():
         n, _ = cv2.connectedComponents((img > 0.02 * 65535).astype(np.uint8))
         counts.append(n - 1)
     assert counts == [3, 6]
+
+
+def test_distortion_map_matches_the_exact_inverse():
+    """The remap grid (exact every 4 px, Catmull-Rom between) equals Camera.undistort_normalized to 1e-3 px."""
+    from render.scene import _undistorted_grid
+
+    cam = load_camera("lowcost640")
+    grid = _undistorted_grid(cam)
+    rng = np.random.default_rng(1)
+    u, v = rng.integers(0, cam.width, 3000), rng.integers(0, cam.height, 3000)
+    exact = cam.undistort_normalized(np.column_stack([u, v]).astype(float))
+    assert np.max(np.abs(grid[v, u] - exact)) * cam.fx < 1e-3
