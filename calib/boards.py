@@ -23,7 +23,6 @@ corners, ``(i+1)*s, (j+1)*s`` for corner (i, j), id ``j*(COLS_inner) + i``
 """
 from __future__ import annotations
 
-import os
 import re
 from dataclasses import dataclass, field
 
@@ -36,6 +35,9 @@ SPEC_HELP = ("chessboard:COLSxROWS:SQUARE (inner corners, metres), e.g. chessboa
 
 # smallest number of corners a view must give to be used at all
 MIN_CORNERS = 6
+# ChArUco: painted-out markers are trusted (chessboard window) only where the
+# white gap between corner and marker is at least this wide in the image
+GAP_PX = 1.5
 
 
 @dataclass
@@ -239,41 +241,52 @@ class Detection:
     image_points: np.ndarray | None = None  # (n, 2) float64, distorted pixels
     object_points: np.ndarray | None = None  # (n, 3) float64, board frame
     ids: np.ndarray | None = None  # (n,) corner ids (row-major inner-corner index)
-    window: int = 0  # cornerSubPix half-window used (px)
+    window: int = 0  # median cornerSubPix half-window used (px)
 
     @property
     def n(self) -> int:
         return 0 if self.image_points is None else len(self.image_points)
 
 
-def subpix_window(board: Board, pts: np.ndarray, ids: np.ndarray, factor: float = 0.35,
-                  lo: int = 2, hi: int = 25) -> int:
-    """Half-window for ``cornerSubPix`` from the apparent square size in this view.
+def subpix_windows(board: Board, pts: np.ndarray, ids: np.ndarray, factor: float = 0.5,
+                   lo: int = 2, hi: int = 25) -> np.ndarray:
+    """Half-window for ``cornerSubPix`` (per corner; today one value a view) from the apparent square size.
 
-    ``factor`` x the smallest distance between two grid-neighbour corners,
-    clamped to [lo, hi]: large enough to average many edge pixels, small enough
-    never to reach the neighbouring corners (a fixed window that is large
-    against small squares biases those views).
+    ``factor`` x the smallest distance between two grid-neighbour corners
+    detected in the view, clamped to [lo, hi]: large enough to average many
+    edge pixels, never reaching another corner (or, with ``factor`` from the
+    marker gap, a ChArUco marker).  A fixed window that is large against small
+    squares biases those views.
     """
     c, _ = board.inner_size
-    pos = {int(k): p for k, p in zip(ids, pts)}
-    d = []
-    for k, p in pos.items():
+    pos = {int(k): n for n, k in enumerate(ids)}
+    near = np.full(len(ids), np.inf)
+    for k, n in pos.items():
         for nb in ((k + 1) if (k % c) != c - 1 else None, k + c):
             if nb is not None and nb in pos:
-                d.append(float(np.hypot(*(pos[nb] - p))))
-    if not d:
-        return lo
-    return int(np.clip(int(np.floor(factor * min(d))), lo, hi))
+                m = pos[nb]
+                dd = float(np.hypot(*(pts[m] - pts[n])))
+                near[n] = min(near[n], dd)
+                near[m] = min(near[m], dd)
+    if not np.any(np.isfinite(near)):
+        return np.full(len(ids), lo, int)
+    # one window for the view, from its smallest neighbour distance: per-corner windows
+    # (larger on the near side of a tilted board) measured worse on rendered views
+    w = int(np.clip(np.floor(factor * np.min(near[np.isfinite(near)])), lo, hi))
+    return np.full(len(ids), w, int)
 
 
-def _refine(gray, pts, win):
+def _refine(gray, pts, wins):
     import cv2
 
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
-    p = np.ascontiguousarray(pts.reshape(-1, 1, 2), dtype=np.float32)
-    p = cv2.cornerSubPix(gray, p, (win, win), (-1, -1), crit)
-    return p.reshape(-1, 2).astype(np.float64)
+    out = np.empty_like(pts, dtype=np.float64)
+    for w in np.unique(wins):
+        sel = wins == w
+        p = np.ascontiguousarray(pts[sel].reshape(-1, 1, 2), dtype=np.float32)
+        p = cv2.cornerSubPix(gray, p, (int(w), int(w)), (-1, -1), crit)
+        out[sel] = p.reshape(-1, 2)
+    return out
 
 
 def read_gray(path: str):
@@ -288,6 +301,47 @@ def read_gray(path: str):
     if img.dtype != np.uint8:
         img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
     return img
+
+
+def _refine_charuco(board: Board, gray, pts, ids, marker_corners):
+    """Sub-pixel ChArUco corners with the markers painted out.
+
+    The detected markers are filled with the paper's white (their quads grown
+    by ~0.5 px for the anti-aliased rim), so the neighbourhood of a corner
+    looks like a plain chessboard and the chessboard window (0.5 x square) can
+    be used.  A corner with fewer than its two adjacent markers detected (an
+    occluded or missed marker could sit in its window), or whose white gap
+    between corner and marker is under GAP_PX (1.5 px), keeps a window inside that gap
+    (0.8 x gap).
+    """
+    import cv2
+
+    gap = (board.square - board.marker) / (2 * board.square)
+    small = subpix_windows(board, pts, ids, factor=min(0.5, 0.8 * gap))
+    big = subpix_windows(board, pts, ids, factor=0.5)
+    quads = [np.asarray(q, np.float64).reshape(4, 2) for q in (marker_corners or [])]
+    g2 = gray.copy()
+    centres = np.array([q.mean(axis=0) for q in quads]) if quads else np.zeros((0, 2))
+    for q, c in zip(quads, centres):
+        side = max(1.0, float(np.mean(np.linalg.norm(q - np.roll(q, 1, axis=0), axis=1))))
+        grown = c + (q - c) * (1.0 + 1.0 / side)
+        x0, y0 = np.floor(grown.min(axis=0)).astype(int) - 2
+        x1, y1 = np.ceil(grown.max(axis=0)).astype(int) + 3
+        patch = gray[max(0, y0):max(0, y1), max(0, x0):max(0, x1)]
+        if patch.size == 0:
+            continue
+        lo_, hi_ = np.percentile(patch, [5, 95])
+        bright = patch[patch > 0.5 * (lo_ + hi_)]
+        white = int(round(float(np.median(bright)))) if bright.size else int(hi_)
+        cv2.fillConvexPoly(g2, np.round(grown * 16).astype(np.int32), white, cv2.LINE_AA, shift=4)
+    wins = small.copy()
+    if len(centres):
+        d = np.linalg.norm(pts[:, None, :] - centres[None, :, :], axis=-1)
+        near = 2.0 * big[:, None]  # ~ the nearest neighbour distance
+        n_adj = np.sum(d < 1.3 * near, axis=1)  # adjacent marker centres are ~0.7 square away, others >= 1.6
+        # painting is trusted only where the white gap is several pixels wide
+        wins = np.where((n_adj >= 2) & (gap * near[:, 0] >= GAP_PX), big, small)
+    return _refine(g2, pts, wins), int(np.median(wins))
 
 
 def detect(board: Board, gray: np.ndarray, path: str = "", sb: bool = False) -> Detection:
@@ -309,12 +363,15 @@ def detect(board: Board, gray: np.ndarray, path: str = "", sb: bool = False) -> 
         ids = np.arange(board.n_corners)
         win = 0
         if not sb:
-            win = subpix_window(board, pts, ids)
-            pts = _refine(gray, pts, win)
+            wins = subpix_windows(board, pts, ids)
+            pts = _refine(gray, pts, wins)
+            win = int(np.median(wins))
         return Detection(path, True, "", size, pts, board.object_points()[ids], ids, win)
 
     cb = board.cv_board()
-    det = cv2.aruco.CharucoDetector(cb)
+    cp = cv2.aruco.CharucoParameters()
+    cp.tryRefineMarkers = True  # look again for markers the board layout predicts
+    det = cv2.aruco.CharucoDetector(cb, cp)
     ch_corners, ch_ids, marker_corners, marker_ids = det.detectBoard(gray)
     nmark = 0 if marker_ids is None else len(marker_ids)
     if ch_ids is None or len(ch_ids) == 0:
@@ -326,11 +383,7 @@ def detect(board: Board, gray: np.ndarray, path: str = "", sb: bool = False) -> 
         return Detection(path, False, f"only {len(ids)} ChArUco corners found (need >= {MIN_CORNERS})", size)
     if cb.checkCharucoCornersCollinear(ch_ids):
         return Detection(path, False, "ChArUco corners found are collinear", size)
-    # the window must stay inside the white gap between a corner and the markers
-    gap = (board.square - board.marker) / (2 * board.square)
-    win = subpix_window(board, pts, ids, factor=min(0.35, 0.8 * gap))
-    if os.environ.get("ORTHOPOSE_CHARUCO_NOREFINE") is None:
-        pts = _refine(gray, pts, win)
+    pts, win = _refine_charuco(board, gray, pts, ids, marker_corners)
     obj, img = cb.matchImagePoints(pts.reshape(-1, 1, 2).astype(np.float32), ch_ids)
     obj = board.object_points()[ids]  # same as matchImagePoints' but in float64
     if len(obj) != len(img):

@@ -19,6 +19,7 @@ from .errors import UserError
 COMMAND_MODULES = [
     "pipeline.demo",
     "pipeline.bench",
+    "calib.cli",
     "render.cli",
     "pipeline.track",
 ]
