@@ -105,6 +105,9 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+MAX_FRAMES = 10_000_000
+MAX_SIZE = 8192  # px a side: OpenGL framebuffer limits and memory
+
 #: options that do not change what is rendered
 _RUN_ONLY = {"out_dir", "jobs", "resume", "shard", "quiet", "func", "command"}
 
@@ -135,29 +138,31 @@ def run(args) -> int:
     from . import gl
     from .dataset import FrameRenderer, SceneConfig, render_frames, shard_frames, write_groundtruth
     from .sensor import Sensor
-    from .trajectory import check_trajectory, make_trajectory
-
-    from .trajectory import TRAJECTORIES
+    from .trajectory import TRAJECTORIES, check_trajectory, make_trajectory
 
     from_file = args.trajectory not in TRAJECTORIES
     if from_file and not (os.path.isfile(args.trajectory) or args.trajectory.endswith(".tum")):
         raise UserError(f"unknown trajectory {args.trajectory!r}: use one of {', '.join(TRAJECTORIES)} "
                         "or the path of a TUM pose file")
-    if args.frames is not None and args.frames < 1:
-        raise UserError(f"--frames must be at least 1, got {args.frames}")
-    if not args.fps > 0:
+    if args.frames is not None and not 1 <= args.frames <= MAX_FRAMES:
+        raise UserError(f"--frames must be 1..{MAX_FRAMES}, got {args.frames} (split bigger sets into folders)")
+    if args.size is not None and max(args.size) > MAX_SIZE:
+        raise UserError(f"--size at most {MAX_SIZE} px a side, got {args.size[0]}x{args.size[1]}")
+    if not 0 < args.fps < float("inf"):
         raise UserError(f"--fps must be positive, got {args.fps}")
     if args.jobs < 1:
         raise UserError(f"--jobs must be at least 1, got {args.jobs}")
     for name in ("exposure", "noise", "full_well", "emitter_peak", "sun_intensity"):
         if not getattr(args, name) >= 0:
             raise UserError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    if not args.psf_sigma >= 0.3:
-        raise UserError(f"--psf-sigma must be at least 0.3 px, got {args.psf_sigma}")
-    if args.stars < 0 or args.glints < 0:
-        raise UserError("--stars and --glints must be >= 0")
+    if not 0.3 <= args.psf_sigma <= 50:
+        raise UserError(f"--psf-sigma must be 0.3..50 px, got {args.psf_sigma}")
+    if not (0 <= args.stars <= 100000 and 0 <= args.glints <= 1000):
+        raise UserError("--stars must be 0..100000 and --glints 0..1000")
     target = load_target(args.target)
     camera = _scaled_camera(load_camera(args.camera), args.size)
+    if max(camera.size) > MAX_SIZE:
+        raise UserError(f"camera image {camera.width}x{camera.height} is larger than {MAX_SIZE} px a side")
     if from_file:
         from pipeline.tum import read_tum
 
