@@ -149,7 +149,7 @@ def run(args) -> int:
     if args.size is not None and max(args.size) > MAX_SIZE:
         raise UserError(f"--size at most {MAX_SIZE} px a side, got {args.size[0]}x{args.size[1]}")
     if not 0 < args.fps < float("inf"):
-        raise UserError(f"--fps must be positive, got {args.fps}")
+        raise UserError(f"--fps must be a positive finite number, got {args.fps}")
     if args.jobs < 1:
         raise UserError(f"--jobs must be at least 1, got {args.jobs}")
     for name in ("exposure", "noise", "full_well", "emitter_peak", "sun_intensity"):
