@@ -95,6 +95,9 @@ def add_parser(subparsers) -> None:
     g.add_argument("--emitter-peak", type=float, default=0.5, metavar="FRAC",
                    help="emitter spot peak at exposure 1, fraction of full scale [0.5]")
     g = p.add_argument_group("dataset")
+    g.add_argument("--falloff", type=float, default=0.0, metavar="M",
+                   help="emitters dim with the inverse square of their range, --emitter-peak holding at M "
+                        "metres (0: constant brightness) [0]")
     g.add_argument("--png-level", type=int, default=1, choices=range(10), metavar="L",
                    help="PNG compression: 0 stored, 1 fast [1], 2-9 smaller and slower")
     g.add_argument("--seed", type=int, default=0, help="random seed [0]")
@@ -152,7 +155,7 @@ def run(args) -> int:
         raise UserError(f"--fps must be a positive finite number, got {args.fps}")
     if args.jobs < 1:
         raise UserError(f"--jobs must be at least 1, got {args.jobs}")
-    for name in ("exposure", "noise", "full_well", "emitter_peak", "sun_intensity"):
+    for name in ("exposure", "noise", "full_well", "emitter_peak", "sun_intensity", "falloff"):
         if not getattr(args, name) >= 0:
             raise UserError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if not 0.3 <= args.psf_sigma <= 50:
@@ -189,7 +192,7 @@ def run(args) -> int:
                       seed=args.seed, fps=args.fps, colour=args.colour, psf_sigma=args.psf_sigma,
                       emitter_peak=args.emitter_peak, sun_az_el_deg=tuple(args.sun),
                       sun_intensity=args.sun_intensity, stars=args.stars, glints=args.glints,
-                      glint_where=args.glint_where, earth=args.earth,
+                      glint_where=args.glint_where, earth=args.earth, falloff_m=args.falloff,
                       png_level=args.png_level)
     options = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items() if k not in _RUN_ONLY}
     options["frames"] = len(R)

@@ -52,6 +52,7 @@ class SceneConfig:
     stars: int = 0
     glints: int = 0
     glint_where: str = "body"  # body | image
+    falloff_m: float = 0.0  # > 0: emitter brightness falls off as (falloff_m / range)^2
     earth: bool = False
     png_level: int = 1
 
@@ -167,6 +168,8 @@ class FrameRenderer:
         if np.any(vis):
             col = self.colours[vis]
             f = flux * (col if cfg.rgb else col.mean(axis=1, keepdims=True))
+            if cfg.falloff_m:  # inverse-square: emitter_peak holds at falloff_m metres
+                f = f * (cfg.falloff_m / np.linalg.norm(st["X_cam"][vis], axis=1))[:, None] ** 2
             splat(signal, st["uv"][vis], f, cfg.psf_sigma)
         return cfg.sensor.capture(signal, rng)
 

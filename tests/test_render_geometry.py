@@ -280,3 +280,24 @@ def test_distortion_map_matches_the_exact_inverse():
     u, v = rng.integers(0, cam.width, 3000), rng.integers(0, cam.height, 3000)
     exact = cam.undistort_normalized(np.column_stack([u, v]).astype(float))
     assert np.max(np.abs(grid[v, u] - exact)) * cam.fx < 1e-3
+
+
+def test_inverse_square_falloff():
+    cam = small("pinhole640", 0.5)
+    tg = target_from_dict({"name": "two-ranges", "emitters": [
+        {"id": "near", "position": [-0.1, 0.0, 0.0]}, {"id": "far", "position": [0.2, 0.0, 1.0]},
+        {"id": "x", "position": [0.0, 0.1, 0.0]}]})
+    t = np.array([0.0, 0.0, 1.0])
+    cfg = SceneConfig(cam, tg, np.eye(3)[None], t[None], sensor=NOISELESS, falloff_m=1.0, emitter_peak=0.4)
+    fr = FrameRenderer(cfg)
+    try:
+        img = fr.render(0).astype(float)
+    finally:
+        fr.close()
+    st = emitter_states(cam, tg, np.eye(3), t)
+    sums = []
+    for u, v in st["uv"][:2]:
+        ui, vi = int(round(u)), int(round(v))
+        sums.append(img[vi - 7:vi + 8, ui - 7:ui + 8].sum())
+    ranges = np.linalg.norm(st["X_cam"][:2], axis=1)
+    assert abs(sums[0] / sums[1] - (ranges[1] / ranges[0]) ** 2) < 0.01
