@@ -113,6 +113,8 @@ def run_calibrate(args) -> int:
     if args.reject_factor <= 1 or args.reject_margin < 0:
         raise UserError("--reject-factor must be > 1 and --reject-margin >= 0")
 
+    import numpy as np
+
     from .boards import Detection, detect, read_gray
     from .calibrate import calibrate_views
 
@@ -157,11 +159,9 @@ def run_calibrate(args) -> int:
 
         rep = write_report(args.report, res, dets, board, settings)
     cam = res.camera
-    per_view = [float("nan")] * len(dets)
-    for k, i in enumerate(res.views):
-        per_view[i] = float(res.per_view_rms[k])
     extra = {"avg_reprojection_error": float(res.rms),
-             "per_view_reprojection_errors": [float(res.per_view_rms[k]) for k in range(len(res.views))],
+             # (n, 1): a 2-D matrix is written as !!opencv-matrix (a 1-D one would be !!opencv-nd-matrix)
+             "per_view_reprojection_errors": np.asarray(res.per_view_rms, float).reshape(-1, 1),
              "calibration_board": board.spec, "calibration_views_used": len(res.views),
              "calibration_views_total": len(dets)}
     cam.save_ros(ros_out)
