@@ -113,17 +113,62 @@ def _corpus_files():
     return out
 
 
-@pytest.mark.parametrize("name,path", _corpus_files())
-def test_corpus_replay(name, path, tmp_path):
+#: corpus inputs that still show a finding in a file this suite does not own (strict xfail: fix -> XPASS -> drop here)
+KNOWN_FINDINGS = {
+    "image/ihdr-65535x65535-rgba16.png": "finding: pipeline.sequence.read_image lets cv2.error (CV_IO_MAX_IMAGE_PIXELS "
+                                         "assertion) escape for a PNG whose header claims 65535x65535 pixels",
+    "gray/ihdr-65535x65535-rgba16.png": "finding: calib.boards.read_gray lets cv2.error (CV_IO_MAX_IMAGE_PIXELS "
+                                        "assertion) escape for a PNG whose header claims 65535x65535 pixels",
+}
+
+
+def _load_extra_readers():
     try:
         import extra_readers  # noqa: F401  (registers board / image readers once they exist)
     except ImportError:
         pass
     rf.reader("target")
+
+
+@pytest.mark.parametrize("name,path", _corpus_files())
+def test_corpus_replay(name, path, tmp_path, request):
+    key = f"{name}/{os.path.basename(path)}"
+    if key in KNOWN_FINDINGS:
+        request.applymarker(pytest.mark.xfail(strict=True, reason=KNOWN_FINDINGS[key]))
+    _load_extra_readers()
     if name not in rf.READERS:
         pytest.skip(f"reader {name!r} not available yet")
     with open(path, "rb") as fh:
         _assert_clean(name, fh.read(), tmp_path)
+
+
+@pytest.mark.parametrize("name,iterations", [("board", 1500), ("image", 600), ("gray", 600)])
+def test_mutation_fuzz_smoke_later_readers(name, iterations, tmp_path):
+    """Board specs (calib.boards.parse_board) and frame decoding (pipeline.sequence.read_image,
+    calib.boards.read_gray) on truncated/corrupt PNG and TIFF files."""
+    _load_extra_readers()
+    if name not in rf.READERS:
+        pytest.skip(f"reader {name!r} not available")
+    import extra_readers
+
+    hostile = [h for h in rf.special_inputs(name) if h != extra_readers.hostile_pngs()[6]]  # that one: xfail below
+    stats = rf.fuzz(name, iterations, seed=6, workdir=str(tmp_path), extra_inputs=hostile)
+    assert stats.accepted > 0 and stats.rejected > 0
+    assert not stats.findings, "\n\n".join(f"{d[:100]!r}\n{v.detail}" for d, v in stats.findings[:3])
+
+
+@pytest.mark.parametrize("name", ["image", "gray"])
+@pytest.mark.xfail(strict=True, reason="finding: cv2.imdecode / cv2.imread raise cv2.error (not ValueError/OSError: "
+                   "a traceback in the CLI) on a PNG header claiming more than 2**30 pixels; pipeline/sequence.py "
+                   "read_image and calib/boards.py read_gray should catch cv2.error and refuse the frame")
+def test_image_readers_refuse_a_header_claiming_huge_dimensions(name, tmp_path):
+    _load_extra_readers()
+    if name not in rf.READERS:
+        pytest.skip(f"reader {name!r} not available")
+    import extra_readers
+
+    v = rf.run_one(name, extra_readers.hostile_pngs()[6], str(tmp_path))
+    assert v.status == "rejected", v.detail
 
 
 # ---------------------------------------------------------------- regression tests, one per fix

@@ -250,11 +250,17 @@ def reader(name):
     return READERS[name]
 
 
-def register_reader(name, fn, check):
+#: readers with their own seeds / generator / hostile inputs: name -> (seeds(), gen(rng, seeds), special())
+CUSTOM: dict = {}
+
+
+def register_reader(name, fn, check, seeds=None, gen=None, special=None):
     """Hook for readers that land later (board specs, image decoding)."""
     if not READERS:
         READERS.update(_readers())
     READERS[name] = (fn, check)
+    if seeds is not None:
+        CUSTOM[name] = (seeds, gen, special)
 
 
 # ------------------------------------------------------------------ seeds
@@ -264,6 +270,8 @@ def seed_inputs(name: str) -> list[bytes]:
     import tempfile
 
     out: list[bytes] = []
+    if name in CUSTOM:
+        return list(CUSTOM[name][0]())
     if name == "target":
         from pipeline.target import PRESETS
 
@@ -347,6 +355,8 @@ def run_one(name: str, data: bytes, workdir: str, slow_s: float = 20.0) -> Verdi
 
 def generate(name: str, rng: random.Random, seeds: list[bytes]) -> bytes:
     """One fuzz input for reader ``name``."""
+    if name in CUSTOM:
+        return CUSTOM[name][1](rng, seeds)
     base = rng.choice(seeds)
     r = rng.random()
     if name in ("target", "camera") and r < 0.45:
@@ -413,6 +423,8 @@ def fuzz(name: str, iterations: int, seed: int, workdir: str, extra_inputs=(), p
 
 def special_inputs(name: str) -> list[bytes]:
     """Hand-made hostile inputs that random mutation would rarely reach."""
+    if name in CUSTOM:
+        return list(CUSTOM[name][2]()) if CUSTOM[name][2] else []
     key = {"target": "emitters", "camera": "camera_matrix", "tum": "x"}.get(name, "x")
     out = [deep_nesting().encode(), deep_nesting(3000, "{a: ", "}").encode(), alias_bomb(key).encode(),
            b"", b"\xff\xfe\x00\x00", b"\x89PNG\r\n\x1a\n" + bytes(32)]
