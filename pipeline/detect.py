@@ -371,10 +371,12 @@ def _detect_window(gray, rgb, box, st: FrameStats, cfg: DetectConfig, W: int, H:
         if near and depth == 0:
             g = R + kk + 2
             nb = (max(x0 + xx - g, 0), max(y0 + yy - g, 0), min(x0 + xx + g + 1, W), min(y0 + yy + g + 1, H))
-            for row in _detect_window(gray, rgb, nb, st, cfg, W, H, depth=1):
-                if abs(row[0] - (x0 + xx)) <= 1.5 and abs(row[1] - (y0 + yy)) <= 1.5:
-                    out.append(tuple(row) + ("done",))
-                    break
+            sub = _detect_window(gray, rgb, nb, st, cfg, W, H, depth=1)
+            if sub:
+                d = [np.hypot(r[0] - (x0 + xx), r[1] - (y0 + yy)) for r in sub]
+                j = int(np.argmin(d))
+                if d[j] <= cfg.min_separation + 1.0:
+                    out.append(tuple(sub[j]) + ("done",))
             continue
         if area < cfg.min_area or area > cfg.max_area:
             continue

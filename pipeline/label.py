@@ -53,13 +53,18 @@ class LabelConfig:
     stages: blob counts of the search stages (each capped by max_search_blobs).
     min_inliers: a labelling needs at least this many emitters (4: one more than P3P).
     colour_tol: largest distance between a blob's and an emitter's normalised colour (0..~1.4).
+    refine_top: this many of the best distinct labellings are refined (Gauss-Newton pose) and re-scored.
+    refine_gate_px: after refinement, every labelled emitter must reproject this close to its blob.
     """
 
-    gate_px: float = 1.5
+    gate_px: float = 3.0
     max_search_blobs: int = 10
     stages: tuple = (6, 10)
     min_inliers: int = 4
     colour_tol: float = 0.5
+    refine_top: int = 6
+    cone_margin_deg: float = 10.0
+    refine_gate_px: float = 1.0
 
 
 @dataclass
@@ -150,9 +155,11 @@ def label_by_codes(comp: np.ndarray) -> np.ndarray | None:
 # ------------------------------------------------------------------ visibility
 
 def expected_visible(target: Target, R: np.ndarray, t: np.ndarray, camera: Camera | None = None,
-                     frame_index: int | None = None) -> np.ndarray:
+                     frame_index: int | None = None, cone_margin_deg: float = 0.0) -> np.ndarray:
     """(..., N) bool: emitter in front of the camera, inside its emission cone, not hidden by the body box,
-    lit (blink) and, with a camera, inside the image."""
+    lit (blink) and, with a camera, inside the image.  ``cone_margin_deg`` widens (> 0) or narrows (< 0)
+    every emission cone: the search lets an emitter explain a blob with a wider cone and counts it as
+    missing only with a narrower one, so poses near a cone's edge are not judged on a coin toss."""
     R = np.asarray(R, float)
     t = np.asarray(t, float)
     P = target.positions
@@ -164,7 +171,8 @@ def expected_visible(target: Target, R: np.ndarray, t: np.ndarray, camera: Camer
     d = to_cam / np.maximum(dist, 1e-12)[..., None]
     for n, e in enumerate(target.emitters):
         if e.normal is not None and e.half_angle_deg is not None:
-            vis[..., n] &= d[..., n, :] @ np.asarray(e.normal) >= np.cos(np.radians(e.half_angle_deg))
+            half = min(max(e.half_angle_deg + cone_margin_deg, 0.0), 180.0)
+            vis[..., n] &= d[..., n, :] @ np.asarray(e.normal) >= np.cos(np.radians(half))
     if target.box is not None and np.all(target.box > 0):
         h = np.asarray(target.box) / 2
         # segment from the emitter (nudged 1 mm towards the camera) to the camera: does it cross the box?
@@ -190,7 +198,8 @@ def expected_visible(target: Target, R: np.ndarray, t: np.ndarray, camera: Camer
 # ------------------------------------------------------------------ prediction
 
 def associate(target: Target, camera: Camera, uv: np.ndarray, R, t, gate_px: float,
-              comp: np.ndarray | None = None, frame_index: int | None = None) -> np.ndarray:
+              comp: np.ndarray | None = None, frame_index: int | None = None,
+              cone_margin_deg: float = 10.0) -> np.ndarray:
     """blob_of (N,): for each emitter predicted visible at pose (R, t), the nearest blob within gate_px,
     each blob used once (closest pairs first)."""
     N = len(target)
@@ -200,7 +209,7 @@ def associate(target: Target, camera: Camera, uv: np.ndarray, R, t, gate_px: flo
         return blob_of
     Xc = np.asarray(R) @ target.positions.T + np.asarray(t).reshape(3, 1)
     pred = camera.project(Xc.T)
-    vis = expected_visible(target, R, t, None, frame_index)
+    vis = expected_visible(target, R, t, None, frame_index, cone_margin_deg)
     d = np.linalg.norm(pred[:, None, :] - uv[None, :, :], axis=-1)
     d[~vis] = np.inf
     if comp is not None:
@@ -317,9 +326,9 @@ def search(target: Target, camera: Camera, uv: np.ndarray, bearings: np.ndarray,
         xy_all = bearings[:, :2] / bearings[:, 2:3]
     xy_all = np.where(np.isfinite(xy_all), xy_all, 1e6)
     P = target.positions
-    best = None
     total = 0
     tried = 0
+    pool: list = []
     for stage in cfg.stages:
         m = min(stage, cfg.max_search_blobs, n)
         if m < 3 or m <= tried:
@@ -329,23 +338,92 @@ def search(target: Target, camera: Camera, uv: np.ndarray, bearings: np.ndarray,
         if res is None:
             continue
         total += res["hypotheses"]
-        if best is None or res["key"] > best["key"]:
-            best = res
-        if best["inliers"] >= cfg.min_inliers and best["missing"] == 0:
+        pool.extend(_refine_candidates(target, camera, xy_all, bearings, comp, res["cands"], cfg, frame_index))
+        pool.sort(key=lambda c: (-c["inliers"], c["missing"], c["rms"]))
+        if pool and pool[0]["inliers"] >= cfg.min_inliers and pool[0]["missing"] == 0:
             break
-    if best is None or best["inliers"] < cfg.min_inliers:
-        out = Labelling(np.full(N, -1), hypotheses=total)
-        return out
-    # ambiguity: equally good hypotheses with other labels (symmetric targets)
-    R, t, blob_of = best["R"], best["t"], best["blob_of"]
-    amb = best["ties"]
-    if amb and prior is not None and best["tie_R"] is not None:
+    if not pool or pool[0]["inliers"] < cfg.min_inliers:
+        return Labelling(np.full(N, -1), hypotheses=total)
+    best = pool[0]
+    # ambiguity: equally good refined labellings that differ (symmetric targets)
+    ties = [c for c in pool[1:] if c["inliers"] == best["inliers"] and c["missing"] == best["missing"]
+            and c["rms"] <= 1.5 * best["rms"] + 0.05 * gate and not np.array_equal(c["blob_of"], best["blob_of"])]
+    amb = bool(ties)
+    if amb and prior is not None:
         R0 = np.asarray(prior[0])
-        ang = [np.arccos(np.clip((np.trace(R0.T @ Ri) - 1) / 2, -1, 1)) for Ri in best["tie_R"]]
-        k = int(np.argmin(ang))
-        R, t, blob_of = best["tie_R"][k], best["tie_t"][k], best["tie_blob_of"][k]
-    return Labelling(blob_of, R, t, int(best["inliers"]), int(best["missing"]), float(best["rms"] * f),
-                     total, "search", bool(amb))
+        allc = [best] + ties
+        ang = [np.arccos(np.clip((np.trace(R0.T @ c["R"]) - 1) / 2, -1, 1)) for c in allc]
+        best = allc[int(np.argmin(ang))]
+    return Labelling(best["blob_of"], best["R"], best["t"], int(best["inliers"]), int(best["missing"]),
+                     float(best["rms"] * f), total, "search", amb)
+
+
+def _refine_candidates(target, camera, xy_all, bearings, comp, cands, cfg, frame_index):
+    """Refine each candidate labelling (pose from its labels with the Gauss-Newton finish), then count again
+    the emitters it explains within ``refine_gate_px``: a P3P pose from three noisy blobs extrapolates
+    poorly to the others, the refined one does not."""
+    from .solve import estimate_pose
+
+    N = len(target)
+    f = 0.5 * (camera.fx + camera.fy)
+    g2 = (cfg.refine_gate_px / f) ** 2
+    out = []
+    P = target.positions
+    for c in cands:
+        bo = c["blob_of"]
+        m = bo >= 0
+        if m.sum() < 3:
+            continue
+        b = np.full((N, 3), np.nan)
+        b[m] = bearings[bo[m]]
+        if m.sum() >= 4:
+            try:
+                pr = estimate_pose(b, target, gauss_newton=True)
+            except AttributeError:
+                pr = estimate_pose(b, target, gauss_newton=True, backend="numpy")
+            if not bool(pr.ok):
+                continue
+            R, t = np.asarray(pr.R), np.asarray(pr.t)
+        else:
+            R, t = c["R"], c["t"]
+        for _ in range(2):  # re-associate at the refined pose (may pick up emitters), refine once more
+            Xc = P @ R.T + t
+            if np.any(Xc[:, 2] <= 0):
+                break
+            proj = Xc[:, :2] / Xc[:, 2:3]
+            d2 = ((proj[:, None, :] - xy_all[None]) ** 2).sum(-1)
+            d2 = np.where(comp.T, d2, np.inf)
+            j = np.argmin(d2, axis=1)
+            dmin = d2[np.arange(N), j]
+            vis = expected_visible(target, R, t, None, frame_index, cfg.cone_margin_deg)
+            matched = (dmin < g2) & vis
+            bo = _unique_labels(j, matched, dmin)
+            m = bo >= 0
+            if m.sum() < 4:
+                break
+            b = np.full((N, 3), np.nan)
+            b[m] = bearings[bo[m]]
+            try:
+                pr = estimate_pose(b, target, gauss_newton=True)
+            except AttributeError:
+                pr = estimate_pose(b, target, gauss_newton=True, backend="numpy")
+            if not bool(pr.ok):
+                break
+            R, t = np.asarray(pr.R), np.asarray(pr.t)
+        m = bo >= 0
+        if m.sum() < 3:
+            continue
+        Xc = P @ R.T + t
+        if np.any(Xc[m, 2] <= 0):
+            continue
+        proj = Xc[:, :2] / Xc[:, 2:3]
+        e2 = ((proj[m] - xy_all[bo[m]]) ** 2).sum(-1)
+        if np.any(e2 > g2):
+            continue
+        vis = expected_visible(target, R, t, None, frame_index, -cfg.cone_margin_deg)
+        out.append(dict(blob_of=bo, R=R, t=t, inliers=int(m.sum()), missing=int((vis & ~m).sum()),
+                        rms=float(np.sqrt(e2.mean()))))
+    return out
 
 
 def _search_stage(target, camera, P, xy_all, bearings, comp, m, skip_below, gate, frame_index, cfg):
@@ -387,9 +465,10 @@ def _search_stage(target, camera, P, xy_all, bearings, comp, m, skip_below, gate
     d2 = np.where(comp.T[None], d2, np.inf)
     j = np.argmin(d2, axis=2)
     dmin = np.take_along_axis(d2, j[..., None], axis=2)[..., 0]
-    vis = expected_visible(target, Rh, th, None, frame_index)
+    vis = expected_visible(target, Rh, th, None, frame_index, cfg.cone_margin_deg)
     # an emitter the hypothesis says is hidden (cone, body) cannot explain a blob
     matched = (dmin < gate * gate) & vis
+    vis = vis & expected_visible(target, Rh, th, None, frame_index, -cfg.cone_margin_deg)
     tag = np.where(matched, j, -1 - np.arange(N)[None, :])
     srt = np.sort(tag, axis=1)
     dup = ((srt[:, 1:] == srt[:, :-1]) & (srt[:, 1:] >= 0)).sum(axis=1)
@@ -399,24 +478,22 @@ def _search_stage(target, camera, P, xy_all, bearings, comp, m, skip_below, gate
         rms = np.sqrt(np.where(matched, dmin, 0).sum(axis=1) / np.maximum(matched.sum(axis=1), 1))
     # lexicographic key: inliers, then fewer missing, then lower rms
     key = inl * 1e6 - missing * 1e3 - np.minimum(rms / gate, 0.999) * 1e2
-    h = int(np.argmax(key))
-    blob_of = _unique_labels(j[h], matched[h], dmin[h])
-    # ties: same inliers and missing, rms within 1.5x, and a different labelling
-    tie = np.flatnonzero((inl == inl[h]) & (missing == missing[h]) & (rms <= 1.5 * rms[h] + 0.05 * gate))
-    tie_R, tie_t, tie_bo = [], [], []
-    seen = {tuple(blob_of)}
-    for q in tie[:200]:
+    # the best few distinct labellings go on to refinement
+    order = np.argsort(-key)
+    cands, seen = [], set()
+    for q in order[:400]:
+        if inl[q] < cfg.min_inliers - 1:
+            break
         bo = _unique_labels(j[q], matched[q], dmin[q])
         tb = tuple(bo)
-        if tb not in seen:
-            seen.add(tb)
-            tie_R.append(Rh[q]), tie_t.append(th[q]), tie_bo.append(bo)
-    ties = len(tie_R) > 0
-    if ties:
-        tie_R.insert(0, Rh[h]), tie_t.insert(0, th[h]), tie_bo.insert(0, blob_of)
-    return dict(key=float(key[h]), R=Rh[h], t=th[h], blob_of=blob_of, inliers=int(inl[h]),
-                missing=int(missing[h]), rms=float(rms[h]), hypotheses=H, ties=ties,
-                tie_R=tie_R or None, tie_t=tie_t, tie_blob_of=tie_bo)
+        if tb in seen:
+            continue
+        seen.add(tb)
+        cands.append(dict(key=float(key[q]), blob_of=bo, R=Rh[q], t=th[q], inliers=int(inl[q]),
+                          missing=int(missing[q]), rms=float(rms[q])))
+        if len(cands) >= cfg.refine_top:
+            break
+    return dict(cands=cands, hypotheses=H)
 
 
 def _unique_labels(j, matched, dmin) -> np.ndarray:

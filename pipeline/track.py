@@ -135,7 +135,7 @@ class Tracker:
             Rp, tp = pred
             Xc = self.target.positions @ Rp.T + tp
             uvp = self.camera.project(Xc)
-            vis = expected_visible(self.target, Rp, tp, self.camera, k)
+            vis = expected_visible(self.target, Rp, tp, self.camera, k, cfg.label.cone_margin_deg)
             wins = windows_around(uvp[vis], cfg.window_px, image.shape)
             blobs = detect(image, windows=wins, config=cfg.detect) if len(wins) else Blobs.empty()
             t1 = time.perf_counter()
@@ -315,8 +315,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--overlay", action="store_true", help="write annotated frames to OUT/overlay/")
     p.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
     p.add_argument("--window", type=float, default=8.0, metavar="PX", help="tracking window half-size [8]")
-    p.add_argument("--gate", type=float, default=1.5, metavar="PX",
-                   help="labelling gate: a hypothesis explains a blob within this distance [1.5]")
+    p.add_argument("--gate", type=float, default=3.0, metavar="PX",
+                   help="labelling gate: a hypothesis explains a blob within this distance [3]")
     p.add_argument("--max-search-blobs", type=int, default=10, metavar="N",
                    help="geometric search uses the N brightest blobs (bounds the search: N(N-1)(N-2) triples) [10]")
     p.add_argument("--threshold-sigma", type=float, default=6.0, metavar="K",

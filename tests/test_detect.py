@@ -1,0 +1,143 @@
+"""Bright-spot detection on synthetic frames whose spot centres are known exactly.
+
+Spots are pixel-integrated Gaussians (the renderer's PSF model), drawn here independently of
+render/, with read noise and quantisation, in 8 and 16 bit, mono and RGB.
+"""
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.detect import DetectConfig, block_max, detect, frame_stats, windows_around
+
+_erf = np.vectorize(math.erf)
+
+
+def spot_image(shape, uv, amp, sigma=1.2, bg=6.0, noise=1.0, seed=0, dtype=np.uint8, colours=None):
+    H, W = shape
+    rng = np.random.default_rng(seed)
+    ch = 3 if colours is not None else 1
+    img = np.full((H, W, ch), bg, float)
+    for n, ((u, v), a) in enumerate(zip(uv, amp)):
+        xs = np.arange(max(int(u) - 8, 0), min(int(u) + 9, W))
+        ys = np.arange(max(int(v) - 8, 0), min(int(v) + 9, H))
+        gx = 0.5 * (_erf((xs + 0.5 - u) / (math.sqrt(2) * sigma)) - _erf((xs - 0.5 - u) / (math.sqrt(2) * sigma)))
+        gy = 0.5 * (_erf((ys + 0.5 - v) / (math.sqrt(2) * sigma)) - _erf((ys - 0.5 - v) / (math.sqrt(2) * sigma)))
+        patch = a * np.outer(gy, gx) * 2 * math.pi * sigma ** 2
+        col = np.ones(ch) if colours is None else np.asarray(colours[n], float)
+        img[np.ix_(ys, xs)] += patch[..., None] * col
+    full = np.iinfo(dtype).max
+    img += rng.normal(0, noise, img.shape)
+    out = np.clip(np.rint(img), 0, full).astype(dtype)
+    return out[..., 0] if colours is None else out
+
+
+def match(found, truth):
+    d = np.linalg.norm(found[:, None] - truth[None], axis=-1)
+    return d.min(axis=0)
+
+
+@pytest.mark.parametrize("dtype,scale", [(np.uint8, 1.0), (np.uint16, 257.0)])
+def test_centroids_subpixel_8_and_16_bit(dtype, scale):
+    rng = np.random.default_rng(1)
+    errs = []
+    for seed in range(4):
+        uv = np.column_stack([rng.uniform(12, 628, 8), rng.uniform(12, 468, 8)])
+        img = spot_image((480, 640), uv, rng.uniform(60, 180, 8) * scale, bg=6 * scale, noise=1.0 * scale,
+                         seed=seed, dtype=dtype)
+        b = detect(img)
+        assert len(b) == 8
+        errs.append(match(b.uv, uv))
+    errs = np.concatenate(errs)
+    assert np.median(errs) < 0.05 and errs.max() < 0.2
+
+
+def test_windows_give_the_same_blobs_as_full_frame():
+    rng = np.random.default_rng(2)
+    uv = np.column_stack([rng.uniform(20, 1000, 8), rng.uniform(20, 1000, 8)])
+    img = spot_image((1024, 1024), uv, np.full(8, 120.0), seed=3)
+    full = detect(img)
+    win = detect(img, windows=windows_around(uv + 1.3, 8, img.shape))
+    assert len(full) == len(win) == 8
+    assert np.max(match(win.uv, full.uv)) < 1e-6
+
+
+def test_spot_cut_by_window_edge_is_remeasured():
+    uv = np.array([[200.3, 150.6]])
+    img = spot_image((300, 400), uv, [150.0], seed=4)
+    ref = detect(img)
+    # a window whose edge passes 2 px from the spot centre
+    b = detect(img, windows=np.array([[202, 140, 220, 160]]))
+    assert len(b) == 1 and np.linalg.norm(b.uv[0] - ref.uv[0]) < 1e-6
+
+
+def test_close_pair_is_split_and_each_centroid_stays_accurate():
+    uv = np.array([[100.2, 80.7], [105.4, 81.1]])  # 5.2 px apart: PSFs overlap
+    img = spot_image((160, 200), uv, [140.0, 110.0], seed=5, noise=0.5)
+    b = detect(img)
+    assert len(b) == 2
+    assert np.max(match(b.uv, uv)) < 0.1
+
+
+def test_spot_on_bright_region_is_measured_against_it():
+    """An emitter on a sunlit face: the face is background, not part of the spot."""
+    uv = np.array([[60.4, 50.3]])
+    img = spot_image((120, 160), uv, [160.0], seed=6).astype(float)
+    img[30:90, 40:120] += 40.0  # a uniformly lit face under the spot
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    b = detect(img)
+    assert len(b) == 1
+    assert np.linalg.norm(b.uv[0] - uv[0]) < 0.1
+
+
+def test_gates_reject_large_regions_and_streaks():
+    img = spot_image((200, 200), np.array([[150.3, 150.2]]), [150.0], seed=7).astype(float)
+    img[20:80, 20:80] = 200  # large flat bright region (Earth limb, body)
+    for k in range(30):  # a thin diagonal streak (glint smear)
+        img[120 + k // 3, 20 + k] = 220
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    b = detect(img)
+    assert len(b) == 1 and np.linalg.norm(b.uv[0] - [150.3, 150.2]) < 0.1
+
+
+def test_colour_per_blob():
+    uv = np.array([[40.2, 40.6], [100.7, 60.1], [160.4, 100.3], [60.5, 120.8]])
+    cols = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 1)]
+    img = spot_image((160, 200), uv, np.full(4, 150.0), seed=8, colours=cols)
+    b = detect(img)
+    assert len(b) == 4 and b.colour is not None
+    for u, c in zip(uv, cols):
+        j = int(np.argmin(np.linalg.norm(b.uv - u, axis=1)))
+        assert np.linalg.norm(b.uv[j] - u) < 0.1
+        assert np.linalg.norm(b.colour[j] - np.array(c, float)) < 0.15
+
+
+def test_max_blobs_keeps_the_brightest():
+    rng = np.random.default_rng(9)
+    uv = np.column_stack([rng.uniform(10, 310, 20), rng.uniform(10, 230, 20)])
+    amp = np.linspace(40, 240, 20)
+    img = spot_image((240, 320), uv, amp, seed=10)
+    b = detect(img, config=DetectConfig(max_blobs=5))
+    assert len(b) == 5
+    assert np.all(np.diff(b.flux) <= 0)
+    assert np.max(match(b.uv, uv[-5:])) < 0.2
+
+
+def test_blank_and_bad_frames():
+    assert len(detect(np.zeros((64, 64), np.uint8))) == 0
+    assert len(detect(np.full((64, 64, 3), 255, np.uint8))) == 0  # saturated everywhere: no spot
+    with pytest.raises(ValueError):
+        detect(np.zeros((0, 10), np.uint8))
+    with pytest.raises(ValueError):
+        detect(np.zeros((4, 4, 5), np.uint8))
+
+
+def test_block_max_is_exact_and_stats_are_robust():
+    rng = np.random.default_rng(11)
+    img = rng.integers(0, 255, (37, 53)).astype(np.uint8)
+    bm = block_max(img, 8)
+    ref = np.array([[img[y:y + 8, x:x + 8].max() for x in range(0, 53, 8)] for y in range(0, 37, 8)])
+    assert np.array_equal(bm, ref)
+    flat = np.clip(rng.normal(20, 3, (200, 200)), 0, 255).astype(np.uint8)
+    st = frame_stats(flat)
+    assert abs(st.background - 20) <= 1 and 2.0 < st.noise < 4.0
