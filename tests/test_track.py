@@ -1,0 +1,272 @@
+"""``orthopose track`` end to end on rendered sequences (orthopose render, fixed seeds) and on bad input.
+
+The references are independent of the tracker: the renderer's exact emitter pixels (emitters.csv) and
+poses (groundtruth.tum), OpenCV's Levenberg-Marquardt fit of the reprojection error started at the true
+pose on the same detections (the maximum-likelihood estimate the detections allow), and OpenCV's AP3P on
+the same labelled points.
+"""
+import csv
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.sequence import open_source, read_emitters_csv
+from pipeline.target import Emitter, Target, load_target
+from pipeline.track import pose_errors
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SAMPLE = os.path.join(ROOT, "data", "sample")
+COLOURS = {(1, 1): (1.0, 0.0, 0.0), (1, -1): (0.0, 1.0, 0.0), (-1, 1): (0.0, 0.0, 1.0), (-1, -1): (1.0, 1.0, 1.0)}
+# the sample's lighting: emitters outshine the sunlit body (see data/sample/make_sample.sh)
+LIGHT = ["--sun-intensity", "1", "--exposure", "0.5", "--emitter-peak", "1.2"]
+
+
+def coloured_target(name, path):
+    t = load_target(name)
+    ems = [Emitter(e.id, e.position, e.normal, e.half_angle_deg,
+                   COLOURS[(1 if e.position[0] > 0 else -1, 1 if e.position[1] > 0 else -1)]) for e in t.emitters]
+    Target(name + "-rgb", ems, box=t.box).save(path)
+
+
+
+@pytest.fixture(scope="module")
+def sequences(tmp_path_factory):
+    """Three rendered sequences besides the shipped 3U approach (rendered in parallel, ~10 s)."""
+    base = tmp_path_factory.mktemp("seq")
+    for n in ("1u", "3u"):
+        coloured_target(n, base / f"{n}.yaml")
+    specs = {
+        "1u_approach_stars": ("1u", "approach", 40, 5, ["--range-start", "8", "--range-end", "1", "--stars", "3"]),
+        "3u_tumble": ("3u", "tumble", 60, 5, ["--range", "4"]),
+        "1u_tumble_stars": ("1u", "tumble", 60, 5, ["--range", "3", "--stars", "3"]),
+    }
+    procs = []
+    for name, (tg, traj, n, seed, extra) in specs.items():
+        cmd = [sys.executable, "-m", "pipeline.cli", "render", str(base / name), "--target", str(base / f"{tg}.yaml"),
+               "--camera", "lowcost640", "--size", "640x480", "--trajectory", traj, "--frames", str(n),
+               "--seed", str(seed), "--rate-deg", "20", "--quiet", *LIGHT, *extra]
+        procs.append(subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
+    for p in procs:
+        _, err = p.communicate()
+        assert p.returncode == 0, err.decode()
+    out = {name: str(base / name) for name in specs}
+    out["3u_approach"] = SAMPLE
+    return out
+
+
+def track(src, out, *extra):
+    rc = main(["track", src, "--out", str(out), "--quiet", *extra])
+    return rc
+
+
+def load_run(src, out):
+    seq = open_source(src)
+    truth = read_emitters_csv(os.path.join(src, "emitters.csv"))
+    rows = {int(r["frame"]): r for r in csv.DictReader(open(os.path.join(out, "frames.csv")))}
+    det: dict = {}
+    for r in csv.DictReader(open(os.path.join(out, "detections.csv"))):
+        det.setdefault(int(r["frame"]), []).append((r["id"], float(r["u"]), float(r["v"])))
+    return seq, truth, rows, det
+
+
+def resolvable(tr: dict) -> bool:
+    """>= 4 visible emitters, each at least 4 px from every other visible one."""
+    p = np.array([(u, v) for (u, v, vis) in tr.values() if vis]).reshape(-1, 2)
+    if len(p) < 4:
+        return False
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    return int((d.min(axis=1) >= 4).sum()) >= 4
+
+
+def labels_right(tr: dict, dets) -> bool:
+    vis = [i for i, (_, _, v) in tr.items() if v]
+    for eid, u, v in dets:
+        near = min(vis, key=lambda i: np.hypot(u - tr[i][0], v - tr[i][1]))
+        if near != eid or np.hypot(u - tr[eid][0], v - tr[eid][1]) > 1.0:
+            return False
+    return len(dets) >= 4
+
+
+@pytest.fixture(scope="module")
+def runs(sequences, tmp_path_factory):
+    base = tmp_path_factory.mktemp("track")
+    out = {}
+    for name, src in sequences.items():
+        o = base / name
+        assert track(src, o) == 0
+        out[name] = (src, str(o))
+    return out
+
+
+@pytest.mark.parametrize("name", ["3u_approach", "3u_tumble", "1u_approach_stars", "1u_tumble_stars"])
+def test_every_resolvable_frame_gets_a_pose_with_right_labels(runs, name):
+    src, out = runs[name]
+    seq, truth, rows, det = load_run(src, out)
+    frames = [k for k in range(len(seq)) if resolvable(truth[k])]
+    assert len(frames) >= 0.5 * len(seq)
+    posed = [k for k in frames if rows[k]["status"] == "ok"]
+    right = [k for k in posed if labels_right(truth[k], det.get(k, []))]
+    if "stars" in name:  # 3 false blobs a frame
+        assert len(right) >= 0.99 * len(frames), (len(frames), len(posed), len(right))
+    else:
+        assert len(posed) == len(frames) and len(right) == len(frames), (len(frames), len(posed), len(right))
+    # no pose is ever written for a frame without one, and every written pose is a frame marked ok
+    tum = [ln for ln in open(os.path.join(out, "poses.tum")) if not ln.startswith("#")]
+    assert len(tum) == sum(r["status"] == "ok" for r in rows.values())
+
+
+@pytest.mark.parametrize("name", ["3u_approach", "3u_tumble", "1u_approach_stars", "1u_tumble_stars"])
+def test_centroids_within_a_tenth_of_a_pixel(runs, name):
+    src, out = runs[name]
+    seq, truth, rows, det = load_run(src, out)
+    err = [np.hypot(u - truth[k][i][0], v - truth[k][i][1]) for k, d in det.items() for i, u, v in d]
+    assert len(err) > 50 and np.median(err) <= 0.1
+
+
+def _errors(src, out):
+    seq, truth, rows, det = load_run(src, out)
+    T = seq.target
+    ours, ap3p, lm = [], [], []
+    for k, d in det.items():
+        r = rows[k]
+        if r["status"] != "ok" or not r["ap3p_rot_err_deg"]:
+            continue
+        idx = [T.ids.index(i) for i, _, _ in d]
+        xy = seq.camera.undistort_normalized(np.array([(u, v) for _, u, v in d]))
+        Rg, tg = seq.gt_R[k], seq.gt_t[k]
+        rv, tv = cv2.solvePnPRefineLM(T.positions[idx], xy, np.eye(3), None, cv2.Rodrigues(Rg)[0],
+                                      tg.reshape(3, 1).copy())
+        lm.append(pose_errors(cv2.Rodrigues(rv)[0], tv.ravel(), Rg, tg))
+        ours.append((float(r["rot_err_deg"]), float(r["trans_err_rel"])))
+        ap3p.append((float(r["ap3p_rot_err_deg"]), float(r["ap3p_trans_err_rel"])))
+    return (np.median(np.array(ours), axis=0), np.median(np.array(ap3p), axis=0),
+            np.median(np.array(lm), axis=0), len(ours))
+
+
+@pytest.mark.parametrize("name", ["3u_tumble", "1u_tumble_stars"])
+def test_pose_as_good_as_the_detections_allow(runs, name):
+    ours, ap3p, lm, n = _errors(*runs[name])
+    assert n >= 20
+    assert np.all(ours <= 1.1 * lm), (ours, lm)
+    assert np.all(ours <= ap3p), (ours, ap3p)
+
+
+@pytest.mark.parametrize("name", ["3u_approach", "1u_approach_stars"])
+def test_approach_no_worse_than_ap3p(runs, name):
+    """Far out a face of 4 coplanar emitters a few pixels wide has two poses that fit its centroids
+    about equally (the planar flip): there, LM started at the truth is an oracle, not a bar; our pose is
+    held against AP3P on the same points (README: known limits)."""
+    ours, ap3p, lm, n = _errors(*runs[name])
+    assert n >= 20
+    assert np.all(ours <= ap3p), (ours, ap3p)
+
+
+def test_reports_and_outputs(runs):
+    src, out = runs["3u_approach"]
+    rep = json.load(open(os.path.join(out, "report.json")))
+    for key in ("frames", "poses", "median_rot_err_deg", "median_trans_err_rel", "speed_score"):
+        assert key in rep and key in rep["ap3p"] or key == "frames"
+    assert rep["frames"] == 40 and rep["poses"] == 40
+    assert open(os.path.join(out, "frames.csv")).readline().startswith("frame,status,time_us")
+    assert open(os.path.join(out, "detections.csv")).readline().strip() == "frame,id,u,v"
+    for f in ("report.md", "errors.png", "detections.png", "poses.tum", "ap3p.tum"):
+        assert os.path.getsize(os.path.join(out, f)) > 0
+    # poses.tum has the groundtruth's timestamps
+    gt = [ln.split()[0] for ln in open(os.path.join(src, "groundtruth.tum")) if not ln.startswith("#")]
+    ts = [ln.split()[0] for ln in open(os.path.join(out, "poses.tum")) if not ln.startswith("#")]
+    assert set(float(x) for x in ts) <= set(float(x) for x in gt)
+
+
+def test_overlay_glob_and_max_frames(tmp_path):
+    out = tmp_path / "o"
+    assert track(os.path.join(SAMPLE, "frames", "00002*.png"), out, "--overlay", "--max-frames", "4") == 0
+    rows = list(csv.DictReader(open(out / "frames.csv")))
+    assert len(rows) == 4 and all(r["status"] == "ok" for r in rows)
+    assert len(os.listdir(out / "overlay")) == 4
+
+
+# ------------------------------------------------------------------ bad input
+
+def copy_sample(tmp_path, frames=6):
+    d = tmp_path / "seq"
+    (d / "frames").mkdir(parents=True)
+    for f in ("camera.yaml", "target.yaml", "groundtruth.tum", "emitters.csv"):
+        shutil.copy(os.path.join(SAMPLE, f), d / f)
+    for k in range(30, 30 + frames):
+        shutil.copy(os.path.join(SAMPLE, "frames", f"{k:06d}.png"), d / "frames" / f"{k:06d}.png")
+    return d
+
+
+def test_empty_folder_and_no_frames(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert main(["track", str(tmp_path / "empty")]) == 2
+    (tmp_path / "nof" / "frames").mkdir(parents=True)
+    assert main(["track", str(tmp_path / "nof")]) == 2
+    assert main(["track", str(tmp_path / "x*.png")]) == 2
+    err = capsys.readouterr().err
+    assert "no frames" in err and "no image files match" in err and "Traceback" not in err
+
+
+def test_corrupt_and_truncated_frames_are_skipped_with_a_status(tmp_path, capsys):
+    d = copy_sample(tmp_path)
+    data = open(d / "frames" / "000032.png", "rb").read()
+    open(d / "frames" / "000032.png", "wb").write(data[: len(data) // 2])  # truncated
+    open(d / "frames" / "000033.png", "wb").write(b"not a png at all")
+    assert track(str(d), tmp_path / "o") == 0
+    rows = list(csv.DictReader(open(tmp_path / "o" / "frames.csv")))
+    st = [r["status"] for r in rows]
+    assert st[2] == "unreadable" and st[3] == "unreadable" and st.count("ok") == 4
+    assert "skipped" in capsys.readouterr().err
+
+
+def test_frame_size_mismatch(tmp_path, capsys):
+    d = copy_sample(tmp_path, frames=2)
+    for f in os.listdir(d / "frames"):
+        img = cv2.imread(str(d / "frames" / f))
+        cv2.imwrite(str(d / "frames" / f), cv2.resize(img, (320, 240)))
+    assert track(str(d), tmp_path / "o") == 2
+    assert "320x240" in capsys.readouterr().err
+
+
+def test_bad_target_and_camera_files(tmp_path, capsys):
+    d = copy_sample(tmp_path, frames=2)
+    (tmp_path / "t3.yaml").write_text("emitters:\n - {id: a, position: [0,0,0]}\n - {id: b, position: [0.1,0,0]}\n"
+                                      " - {id: c, position: [0.1,0.1,0]}\n")
+    assert track(str(d), tmp_path / "o", "--target", str(tmp_path / "t3.yaml")) == 2
+    (tmp_path / "cam.yaml").write_text("camera_matrix: [1, 2\nimage_width: :\n")
+    assert track(str(d), tmp_path / "o", "--camera", str(tmp_path / "cam.yaml")) == 2
+    err = capsys.readouterr().err
+    assert "at least 4" in err and "camera file" in err and "Traceback" not in err
+
+
+def test_interrupted_run_leaves_valid_files(tmp_path):
+    d = copy_sample(tmp_path, frames=10)
+    out = tmp_path / "o"
+    p = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "track", str(d), "--out", str(out), "--quiet",
+                          "--overlay"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    fcsv = out / "frames.csv"
+    t0 = time.time()
+    while time.time() - t0 < 60:
+        if fcsv.exists() and len(fcsv.read_text().splitlines()) >= 3:
+            break
+        time.sleep(0.005)
+    p.send_signal(signal.SIGINT)
+    p.communicate(timeout=60)
+    rows = list(csv.DictReader(open(fcsv)))
+    assert len(rows) >= 2 and all(r["status"] for r in rows)
+    tum = [ln for ln in open(out / "poses.tum") if not ln.startswith("#")]
+    assert all(len(ln.split()) == 8 for ln in tum)
+    if p.returncode == 130:  # it was still running: the report says so
+        assert json.load(open(out / "report.json"))["interrupted"] is True
+    else:
+        assert p.returncode == 0
