@@ -138,6 +138,21 @@ def _gray(img: np.ndarray) -> np.ndarray:
     raise ValueError(f"frame must be (H, W) or (H, W, 3), got shape {img.shape}")
 
 
+class _WindowGray:
+    """Channel maximum of an RGB frame computed only for the windows asked for (tracking reads a few
+    hundred pixels; converting the whole frame would cost more than the rest of the frame's work)."""
+
+    def __init__(self, rgb: np.ndarray):
+        self.rgb = rgb
+        self.shape = rgb.shape[:2]
+        self.dtype = rgb.dtype
+
+    def __getitem__(self, key):
+        w = self.rgb[key]
+        g = np.maximum(w[..., 0], w[..., 1])
+        return np.maximum(g, w[..., 2], out=g)
+
+
 def frame_stats(gray: np.ndarray, config: DetectConfig | None = None, step: int = 4) -> FrameStats:
     """Background, noise and threshold of a frame from a sparse subsample (robust: median, MAD)."""
     cfg = config or DetectConfig()
@@ -222,8 +237,8 @@ def detect(image: np.ndarray, windows=None, config: DetectConfig | None = None,
     img = np.asarray(image)
     if img.ndim not in (2, 3) or img.shape[0] == 0 or img.shape[1] == 0:
         raise ValueError(f"frame must be a non-empty (H, W) or (H, W, 3) array, got shape {img.shape}")
-    gray = _gray(img)
     rgb = img if (img.ndim == 3 and img.shape[2] >= 3) else None
+    gray = _WindowGray(img) if (rgb is not None and windows is not None) else _gray(img)
     H, W = gray.shape
     if windows is None:
         st = stats or frame_stats(gray, cfg)
@@ -473,7 +488,7 @@ def _refine(wf, rows, x0, y0, cfg):
                 rows[q][0], rows[q][1] = x0 + p[0], y0 + p[1]
 
 
-def _fit_gaussians(img, uv0, amp0, sigma0, R, iters: int = 8, plane: bool = True):
+def _fit_gaussians(img, uv0, amp0, sigma0, R, iters: int = 6, plane: bool = True):
     """Joint least-squares fit of k Gaussian spots (shared width) plus a background plane to ``img``.
 
     uv0 (k, 2) start positions (x, y) in window pixels; pixels farther than R from every start
@@ -520,19 +535,21 @@ def _fit_gaussians(img, uv0, amp0, sigma0, R, iters: int = 8, plane: bool = True
         J[:, 2 * k:3 * k] = Ag * dy / (s * s)
         J[:, 3 * k] = (Ag * r2).sum(axis=1) / (s ** 3)
         JtJ = J.T @ J
+        JtJ.flat[:: npar + 1] *= 1.0 + 1e-9
         try:
-            step = np.linalg.solve(JtJ + 1e-9 * np.eye(npar) * np.trace(JtJ), J.T @ res)
+            step = np.linalg.solve(JtJ, J.T @ res)
         except np.linalg.LinAlgError:
             return None
         A = np.maximum(A + step[0:k], 1e-6)
-        du, dv = np.clip(step[k:2 * k], -1, 1), np.clip(step[2 * k:3 * k], -1, 1)
+        du = np.minimum(np.maximum(step[k:2 * k], -1.0), 1.0)
+        dv = np.minimum(np.maximum(step[2 * k:3 * k], -1.0), 1.0)
         u += du
         v += dv
-        s = float(np.clip(s + step[3 * k], 0.4, 4.0))
+        s = min(max(s + float(step[3 * k]), 0.4), 4.0)
         bg[0] += step[3 * k + 1]
         if plane:
             bg[1:] += step[3 * k + 2:3 * k + 4]
-        if np.max(np.abs(np.concatenate([du, dv]))) < 1e-4:
+        if max(float(np.abs(du).max()), float(np.abs(dv).max())) < 2e-3:
             break
     out = np.stack([u, v], axis=1)
     if not np.all(np.isfinite(out)) or np.any(np.abs(out - uv0) > 1.5):

@@ -154,6 +154,23 @@ def label_by_codes(comp: np.ndarray) -> np.ndarray | None:
 
 # ------------------------------------------------------------------ visibility
 
+def _cones(target: Target, margin_deg: float):
+    """(N, 3) cone axes and (N,) cosines of the half-angles (+ margin); (None, None) without cones."""
+    key = ("_orthopose_cones", float(margin_deg))
+    cache = target.__dict__.setdefault("_orthopose_label_cache", {})
+    if key not in cache:
+        nrm = np.zeros((len(target), 3))
+        cosh = np.full(len(target), -2.0)  # no cone: always inside
+        any_cone = False
+        for n, e in enumerate(target.emitters):
+            if e.normal is not None and e.half_angle_deg is not None:
+                nrm[n] = e.normal
+                cosh[n] = np.cos(np.radians(min(max(e.half_angle_deg + margin_deg, 0.0), 180.0)))
+                any_cone = True
+        cache[key] = (nrm, cosh) if any_cone else (None, None)
+    return cache[key]
+
+
 def expected_visible(target: Target, R: np.ndarray, t: np.ndarray, camera: Camera | None = None,
                      frame_index: int | None = None, cone_margin_deg: float = 0.0) -> np.ndarray:
     """(..., N) bool: emitter in front of the camera, inside its emission cone, not hidden by the body box,
@@ -169,10 +186,9 @@ def expected_visible(target: Target, R: np.ndarray, t: np.ndarray, camera: Camer
     to_cam = C[..., None, :] - P  # (..., N, 3)
     dist = np.linalg.norm(to_cam, axis=-1)
     d = to_cam / np.maximum(dist, 1e-12)[..., None]
-    for n, e in enumerate(target.emitters):
-        if e.normal is not None and e.half_angle_deg is not None:
-            half = min(max(e.half_angle_deg + cone_margin_deg, 0.0), 180.0)
-            vis[..., n] &= d[..., n, :] @ np.asarray(e.normal) >= np.cos(np.radians(half))
+    nrm, cosh = _cones(target, cone_margin_deg)
+    if nrm is not None:
+        vis &= (np.einsum("...nk,nk->...n", d, nrm) >= cosh)
     if target.box is not None and np.all(target.box > 0):
         h = np.asarray(target.box) / 2
         # segment from the emitter (nudged 1 mm towards the camera) to the camera: does it cross the box?

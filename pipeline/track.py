@@ -53,6 +53,7 @@ class TrackConfig:
     reject_px: float = 1.0  # a trusted pose reprojects every labelled emitter within this
     max_coast: int = 2  # frames without a pose the prediction is trusted for
     basin_ratio: float = 2.0  # keep the predicted pose's basin unless its fit costs more than this x the best
+    basin_min_deg: float = 3.0  # ... checked only when the pose is this far from the prediction
 
 
 @dataclass
@@ -202,6 +203,10 @@ class Tracker:
         (cost more than ``basin_ratio`` times the other): the motion model breaks the tie."""
         from .solve import _gauss_newton_np, _gn_cost
 
+        Rp = np.asarray(prior[0], float)
+        ang = np.degrees(np.arccos(np.clip((np.trace(Rp.T @ R) - 1) / 2, -1, 1)))
+        if ang < self.cfg.basin_min_deg:  # already in the predicted basin
+            return R, t
         P = self.target.positions[m]
         c1 = _gn_cost(P, b, R, t)
         R2, t2 = _gauss_newton_np(P, b, np.asarray(prior[0], float), np.asarray(prior[1], float))
