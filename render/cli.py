@@ -94,10 +94,10 @@ def add_parser(subparsers) -> None:
     g.add_argument("--psf-sigma", type=float, default=1.2, metavar="PX", help="emitter PSF sigma, pixels [1.2]")
     g.add_argument("--emitter-peak", type=float, default=0.5, metavar="FRAC",
                    help="emitter spot peak at exposure 1, fraction of full scale [0.5]")
-    g = p.add_argument_group("dataset")
     g.add_argument("--falloff", type=float, default=0.0, metavar="M",
                    help="emitters dim with the inverse square of their range, --emitter-peak holding at M "
                         "metres (0: constant brightness) [0]")
+    g = p.add_argument_group("dataset")
     g.add_argument("--png-level", type=int, default=1, choices=range(10), metavar="L",
                    help="PNG compression: 0 stored, 1 fast [1], 2-9 smaller and slower")
     g.add_argument("--seed", type=int, default=0, help="random seed [0]")
