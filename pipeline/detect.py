@@ -68,7 +68,7 @@ class DetectConfig:
     body_contrast: float = 0.3
     min_separation: float = 2.5
     centroid_sigma: float = 1.5
-    centroid_iterations: int = 8
+    centroid_iterations: int = 3
     psf_sigma: float = 1.2
     group_distance: float = 7.0
     fit_radius: float = 3.0
@@ -254,7 +254,9 @@ def detect(image: np.ndarray, windows=None, config: DetectConfig | None = None,
         boxes = np.array(_merge_boxes(boxes), dtype=int).reshape(-1, 4)
     rows = []
     for b in boxes:
-        rows.extend(_detect_window(gray, rgb, b, st, cfg, W, H))
+        rows.extend(list(r) for r in _detect_window(gray, rgb, b, st, cfg, W, H))
+    if cfg.fit_radius > 0:
+        _batch_fit(gray, rows, cfg, W, H)
     blobs = _to_blobs(rows, rgb is not None)
     if len(blobs) > 1:
         blobs = _dedupe(blobs)
@@ -357,7 +359,7 @@ def _detect_window(gray, rgb, box, st: FrameStats, cfg: DetectConfig, W: int, H:
     # the opening of noise sits below the mean: remove that pedestal
     quiet = ~cv2.dilate(binary.view(np.uint8), kernel).astype(bool)
     if quiet.sum() >= 8:
-        resid -= float(np.median(resid[quiet]))
+        resid -= float(resid[quiet].mean())
     n, lab, cst, _ = cv2.connectedComponentsWithStats(binary.view(np.uint8), connectivity=8)
     # spot peaks: 3x3 local maxima of the residual inside the components, brightest first,
     # none closer than min_separation to a brighter one
@@ -391,7 +393,7 @@ def _detect_window(gray, rgb, box, st: FrameStats, cfg: DetectConfig, W: int, H:
                 d = [np.hypot(r[0] - (x0 + xx), r[1] - (y0 + yy)) for r in sub]
                 j = int(np.argmin(d))
                 if d[j] <= cfg.min_separation + 1.0:
-                    out.append(tuple(sub[j]) + ("done",))
+                    out.append(list(sub[j]))
             continue
         if area < cfg.min_area or area > cfg.max_area:
             continue
@@ -442,18 +444,19 @@ def _detect_window(gray, rgb, box, st: FrameStats, cfg: DetectConfig, W: int, H:
         peak_raw = float(wf[yy, xx])
         colour = None
         if rgb is not None:
+            # colour: the spot's pixels (core weights) less the background the detector subtracted, taken
+            # as grey (black sky, grey body); identity codes only need a coarse colour
             cwin = rgb[y0 + ay0:y0 + ay1, x0 + ax0:x0 + ax1, :3].astype(np.float32)
-            big = rgb[y0:y1, x0:x1, :3].astype(np.float32)
-            cbg = np.stack([background(np.ascontiguousarray(big[..., c]), kk, cfg.background_orientations)
-                            [ay0:ay1, ax0:ax1] for c in range(3)], axis=-1)
-            c = np.maximum(((cwin - cbg) * (ww / max(ww.max(), 1e-12))[..., None]).sum(axis=(0, 1)), 0.0)
+            gb = bgimg[ay0:ay1, ax0:ax1][..., None]
+            c = np.maximum(((cwin - gb) * (ww / max(ww.max(), 1e-12))[..., None]).sum(axis=(0, 1)), 0.0)
             c = c.astype(np.float64)
             colour = c / c.max() if c.max() > 0 else np.ones(3)
-        out.append([x0 + mx, y0 + my, flux, float(resid[yy, xx]), area, elong, peak_raw >= st.full_scale, colour])
+        out.append([x0 + mx, y0 + my, flux, float(resid[yy, xx]), area, elong, peak_raw >= st.full_scale, colour,
+                    "pending"])
     out = [list(r) for r in out]
     if cfg.fit_radius > 0 and out:
         _refine(wf, out, x0, y0, cfg)  # skips rows a re-centred window has refined already
-    return [tuple(r[:8]) for r in out]
+    return [tuple(r) for r in out]
 
 
 def _refine(wf, rows, x0, y0, cfg):
@@ -480,12 +483,93 @@ def _refine(wf, rows, x0, y0, cfg):
             seen.add(q)
             grp.append(q)
             todo.extend(np.flatnonzero(close[q]).tolist())
-        if any(rows[q][6] or len(rows[q]) > 8 for q in grp) or len(grp) > 4:
+        if any(rows[q][8] != "pending" for q in grp):
             continue
+        if any(rows[q][6] for q in grp) or len(grp) > 4:
+            for q in grp:
+                rows[q][8] = "kept"
+            continue
+        if len(grp) == 1:
+            rows[i][8] = "single"  # fitted with every other lone spot of the frame in one batch
+            continue
+        for q in grp:
+            rows[q][8] = "fit"
         pos = _fit_gaussians(wf, uv[grp], [rows[q][3] for q in grp], cfg.psf_sigma, cfg.fit_radius)
         if pos is not None:
             for q, p in zip(grp, pos):
                 rows[q][0], rows[q][1] = x0 + p[0], y0 + p[1]
+
+
+def _batch_fit(gray, rows, cfg, W, H, iters: int = 5):
+    """Gaussian + background-plane fit of every lone spot at once (batched Gauss-Newton over a disk of
+    radius ``fit_radius`` around each spot): the same model as :func:`_fit_gaussians`, a fraction of its
+    per-spot cost."""
+    idx = [n for n, r in enumerate(rows) if r[8] == "single"]
+    if not idx:
+        return
+    R = int(np.floor(cfg.fit_radius))
+    L = 2 * R + 1
+    oy, ox = np.mgrid[-R:R + 1, -R:R + 1]
+    disk = (ox * ox + oy * oy) <= cfg.fit_radius ** 2 + 0.5
+    ox, oy = ox[disk].astype(float), oy[disk].astype(float)
+    cx = np.array([int(round(rows[n][0])) for n in idx])
+    cy = np.array([int(round(rows[n][1])) for n in idx])
+    inside = (cx - R >= 0) & (cy - R >= 0) & (cx + R < W) & (cy + R < H)
+    idx = [n for n, ok in zip(idx, inside) if ok]
+    if not idx:
+        return
+    cx, cy = cx[inside], cy[inside]
+    z = np.stack([np.asarray(gray[y - R:y + R + 1, x - R:x + R + 1], dtype=np.float64)[disk]
+                  for x, y in zip(cx, cy)])  # (k, P)
+    k = len(idx)
+    u = np.array([rows[n][0] for n in idx]) - cx  # offsets from the stencil centre
+    v = np.array([rows[n][1] for n in idx]) - cy
+    A = np.maximum(np.array([rows[n][3] for n in idx], float), 1e-6)
+    s = np.full(k, float(cfg.psf_sigma))
+    b0 = np.zeros(k)
+    bx = np.zeros(k)
+    by = np.zeros(k)
+    J = np.empty((k, ox.size, 7))
+    J[:, :, 4] = 1.0
+    J[:, :, 5] = ox
+    J[:, :, 6] = oy
+    ok = np.ones(k, bool)
+    for _ in range(iters):
+        dx = ox[None] - u[:, None]
+        dy = oy[None] - v[:, None]
+        r2 = dx * dx + dy * dy
+        s2 = (s * s)[:, None]
+        g = np.exp(-r2 / (2 * s2))
+        Ag = g * A[:, None]
+        res = z - (Ag + b0[:, None] + bx[:, None] * ox + by[:, None] * oy)
+        J[:, :, 0] = g
+        J[:, :, 1] = Ag * dx / s2
+        J[:, :, 2] = Ag * dy / s2
+        J[:, :, 3] = Ag * r2 / (s2 * s[:, None])
+        JtJ = np.einsum("kpi,kpj->kij", J, J)
+        JtJ[:, range(7), range(7)] *= 1.0 + 1e-9
+        Jtr = np.einsum("kpi,kp->ki", J, res)
+        try:
+            step = np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            return
+        step = np.where(np.isfinite(step), step, 0.0)
+        A = np.maximum(A + step[:, 0], 1e-6)
+        du = np.clip(step[:, 1], -1, 1)
+        dv = np.clip(step[:, 2], -1, 1)
+        u += du
+        v += dv
+        s = np.clip(s + step[:, 3], 0.4, 4.0)
+        b0 += step[:, 4]
+        bx += step[:, 5]
+        by += step[:, 6]
+        if np.max(np.abs(du)) < 2e-3 and np.max(np.abs(dv)) < 2e-3:
+            break
+    for q, n in enumerate(idx):
+        nu, nv = cx[q] + u[q], cy[q] + v[q]
+        if np.isfinite(nu) and np.isfinite(nv) and abs(nu - rows[n][0]) <= 1.5 and abs(nv - rows[n][1]) <= 1.5:
+            rows[n][0], rows[n][1] = float(nu), float(nv)
+        rows[n][8] = "fit"
 
 
 def _fit_gaussians(img, uv0, amp0, sigma0, R, iters: int = 6, plane: bool = True):
