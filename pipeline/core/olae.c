@@ -108,14 +108,40 @@ static double solve_frame(const double A[9], const double B[9], const double C[9
     return gg;
 }
 
+/* body frame first; the three 180-degree-turned frames only when |g|^2 > 3 or singular.  |g|^2 (inf: failed) */
+static double solve_any_frame(const double A[9], const double B[9], const double C[9], double Rbest[9])
+{
+    static const double frames[4][3] = {{1, 1, 1}, {1, -1, -1}, {-1, 1, -1}, {-1, -1, 1}};
+    double Rf[9], best, gg;
+    int k, m;
+    best = solve_body_frame(A, B, C, Rbest);
+    if (!(best <= OLAE_GG_SWITCH)) {
+        for (m = 1; m < 4; ++m) {
+            gg = solve_frame(A, B, C, frames[m], Rf);
+            if (gg < best) {
+                best = gg;
+                for (k = 0; k < 9; ++k) Rbest[k] = Rf[k];
+            }
+        }
+    }
+    return best;
+}
+
+int op_olae_spans_plane(const double S[9]) { return spans_plane(S); }
+
+int op_olae_rotation_from_moments(const double A[9], const double B[9], const double C[9], double R[9])
+{
+    if (!spans_plane(A) || !isfinite(solve_any_frame(A, B, C, R))) return 0;
+    return 1;
+}
+
 int op_olae_from_moments(const double A_in[9], const double B[9], const double C_in[9],
                          const double cbody[3], const double ccam[3], const double *R0,
                          double R[9], double t[3])
 {
-    static const double frames[4][3] = {{1, 1, 1}, {1, -1, -1}, {-1, 1, -1}, {-1, -1, 1}};
-    double Ar[9], Cr[9], Rf[9], Rbest[9], best, gg;
+    double Ar[9], Cr[9], Rbest[9], best;
     const double *A = A_in, *C = C_in;
-    int r, c, k, m;
+    int r, c, k;
     if (!spans_plane(B) || !spans_plane(A_in)) {
         op_olae_nan(R, t);
         return 0;
@@ -134,16 +160,7 @@ int op_olae_from_moments(const double A_in[9], const double B[9], const double C
         A = Ar;
         C = Cr;
     }
-    best = solve_body_frame(A, B, C, Rbest);
-    if (!(best <= OLAE_GG_SWITCH)) {
-        for (m = 1; m < 4; ++m) {
-            gg = solve_frame(A, B, C, frames[m], Rf);
-            if (gg < best) {
-                best = gg;
-                for (k = 0; k < 9; ++k) Rbest[k] = Rf[k];
-            }
-        }
-    }
+    best = solve_any_frame(A, B, C, Rbest);
     if (!isfinite(best)) {
         op_olae_nan(R, t);
         return 0;

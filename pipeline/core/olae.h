@@ -75,6 +75,13 @@ int op_olae_from_moments(const double A[9], const double B[9], const double C[9]
                          const double cbody[3], const double ccam[3], const double *R0,
                          double R[9], double t[3]);
 
+/* Lower still, for callers that checked B once themselves (the pose stage, per frame): the rotation
+ * alone from A, B, C (B must span a plane; A is checked).  Returns 1, or 0 (R then undefined). */
+int op_olae_rotation_from_moments(const double A[9], const double B[9], const double C[9], double R[9]);
+
+/* 1 if the symmetric scatter matrix S = sum w q q^T spans at least a plane (the test on B and A above). */
+int op_olae_spans_plane(const double S[9]);
+
 /* Fill R and t with NaN (the failure value). */
 void op_olae_nan(double R[9], double t[3]);
 

@@ -44,9 +44,21 @@ int op_pose_target_init(op_pose_target *tg, const double *P, int n, const int *i
             T->Pc[3 * k + 1] = T->R_bc[1] * d0 + T->R_bc[4] * d1 + T->R_bc[7] * d2;
             T->Pc[3 * k + 2] = T->R_bc[2] * d0 + T->R_bc[5] * d1 + T->R_bc[8] * d2;
         }
+        tg->tijk[3 * m] = (unsigned char)T->i;
+        tg->tijk[3 * m + 1] = (unsigned char)T->j;
+        tg->tijk[3 * m + 2] = (unsigned char)T->k;
         ++m;
     }
     if (m == 0) return 0;
+    /* per right-angle vertex lists (counting sort on j, target order kept within a vertex) */
+    for (k = 0; k <= n; ++k) tg->vstart[k] = 0;
+    for (i = 0; i < m; ++i) ++tg->vstart[tg->tr[i].j + 1];
+    for (k = 0; k < n; ++k) tg->vstart[k + 1] = (unsigned char)(tg->vstart[k + 1] + tg->vstart[k]);
+    {
+        unsigned char fill[OP_POSE_MAX_POINTS];
+        for (k = 0; k < n; ++k) fill[k] = tg->vstart[k];
+        for (i = 0; i < m; ++i) tg->vtri[fill[tg->tr[i].j]++] = (unsigned char)i;
+    }
     tg->n = n;
     tg->ntriples = m;
     return 1;
@@ -103,24 +115,24 @@ static double tri_score(const double *bi, const double *bj, const double *bk)
     return c0 * c0 + c1 * c1 + c2 * c2;
 }
 
-/* Of ns P3P candidates keep the one that best explains the seen emitters other than (ti, tj, tk).
+/* Of ns P3P candidates keep the one that best explains the seen emitters oth[0 .. no) (the others).
  * Candidates are in the frame of the points Pf (the triple's canonical frame, or the body frame when
- * R_bc is NULL); the winner is mapped to the body frame: R = Rc R_bc^T, t = tc - R t_bc.
- * Returns 1 and the body pose if any candidate is finite. */
-static int pick_candidate(const double *Pf, int n, const double *bn, const unsigned char *seen, int ti, int tj,
-                          int tk, const double *Rc, const double *tc, int ns, const double *R_bc,
-                          const double *t_bc, double R0[9], double t0[3])
+ * R_bc is NULL); the winner is mapped to the body frame: R = Rc R_bc^T, t = tc - R t_bc.  A candidate's
+ * sum is abandoned once it reaches the best so far.  Returns 1 and the body pose if any candidate is finite. */
+static int pick_candidate(const double *Pf, const int *oth, int no, const double *bn, const double *Rc,
+                          const double *tc, int ns, const double *R_bc, const double *t_bc, double R0[9],
+                          double t0[3])
 {
     double best = INFINITY;
-    int s, i, k, r, c, bs = -1;
+    int s, a, k, r, c, bs = -1;
     for (s = 0; s < ns; ++s) {
         const double *Rs = Rc + 9 * s, *ts = tc + 3 * s;
         double X[3], sc = 0.0, chk = 0.0;
         for (k = 0; k < 9; ++k) chk += Rs[k];
         chk += ts[0] + ts[1] + ts[2];
         if (!isfinite(chk)) continue; /* a finite sum means every entry is finite */
-        for (i = 0; i < n; ++i) {
-            if (!seen[i] || i == ti || i == tj || i == tk) continue;
+        for (a = 0; a < no && sc < best; ++a) {
+            const int i = oth[a];
             xform(Rs, ts, Pf + 3 * i, X);
             sc += chord2(bn + 3 * i, X);
         }
@@ -171,69 +183,98 @@ static void orthonormalize(double R[9])
  * of the P3P-placed points (thesis ch. V.H, Fig. 21); this gives the bearings' own best t for OLAE's R.
  * Solved in a frame E = [e1 e2 e3] with e3 along the mean bearing, where each bearing is (x, y, z) with
  * x, y small and 1 - z^2 = x^2 + y^2 is formed without cancellation: the depth direction of a small, far
- * target is then as accurate as the bearings allow.  Leaves t unchanged if the system is singular. */
-static void refit_translation(const op_pose_target *tg, const double *bn, const unsigned char *seen,
-                              const double R[9], double t[3])
+ * target is then as accurate as the bearings allow.  Everything but the right-hand side depends on the
+ * bearings alone, so it is set up once per frame (refit_setup) and each pass only forms y (refit_apply). */
+typedef struct {
+    int ok;                                  /* 0: singular normal matrix, t is left unchanged */
+    double E[9];                             /* rows e1, e2, e3 */
+    double x[OP_POSE_MAX_POINTS], y[OP_POSE_MAX_POINTS], z[OP_POSE_MAX_POINTS], s2[OP_POSE_MAX_POINTS];
+    double adj[6], inv;                      /* adjugate (00 01 02 11 12 22) and 1 / det of the normal matrix */
+} refit_frame;
+
+static void refit_setup(const double *bs, int ns, refit_frame *F)
 {
-    double m[3] = {0, 0, 0}, e1[3], e2[3], e3[3], nm, A[6] = {0, 0, 0, 0, 0, 0}, y[3] = {0, 0, 0};
-    double a00, a01, a02, a11, a12, a22, det, tr, inv, tp[3], tn[3];
+    double m[3] = {0, 0, 0}, e1[3], e3[3], nm, A[6] = {0, 0, 0, 0, 0, 0}, det, tr, *E = F->E;
     int i, k;
-    for (i = 0; i < tg->n; ++i)
-        if (seen[i])
-            for (k = 0; k < 3; ++k) m[k] += bn[3 * i + k];
+    F->ok = 0;
+    for (i = 0; i < ns; ++i) {
+        m[0] += bs[3 * i];
+        m[1] += bs[3 * i + 1];
+        m[2] += bs[3 * i + 2];
+    }
     nm = sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]);
     if (!(nm > 0.0)) return;
-    for (k = 0; k < 3; ++k) e3[k] = m[k] / nm;
+    nm = 1.0 / nm;
+    for (k = 0; k < 3; ++k) e3[k] = m[k] * nm;
     /* e1: the axis least aligned with e3, orthogonalised; e2 = e3 x e1 */
     k = (fabs(e3[0]) <= fabs(e3[1]) && fabs(e3[0]) <= fabs(e3[2])) ? 0 : (fabs(e3[1]) <= fabs(e3[2]) ? 1 : 2);
     e1[0] = (k == 0) - e3[k] * e3[0];
     e1[1] = (k == 1) - e3[k] * e3[1];
     e1[2] = (k == 2) - e3[k] * e3[2];
     nm = 1.0 / sqrt(e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2]);
-    for (k = 0; k < 3; ++k) e1[k] *= nm;
-    e2[0] = e3[1] * e1[2] - e3[2] * e1[1];
-    e2[1] = e3[2] * e1[0] - e3[0] * e1[2];
-    e2[2] = e3[0] * e1[1] - e3[1] * e1[0];
-    for (i = 0; i < tg->n; ++i) {
-        const double *b = bn + 3 * i, *P = tg->P + 3 * i;
-        double Y[3], x, yy, z, Y1, Y2, Y3, bY, s2;
-        if (!seen[i]) continue;
-        Y[0] = R[0] * P[0] + R[1] * P[1] + R[2] * P[2];
-        Y[1] = R[3] * P[0] + R[4] * P[1] + R[5] * P[2];
-        Y[2] = R[6] * P[0] + R[7] * P[1] + R[8] * P[2];
-        x = e1[0] * b[0] + e1[1] * b[1] + e1[2] * b[2];
-        yy = e2[0] * b[0] + e2[1] * b[1] + e2[2] * b[2];
-        z = e3[0] * b[0] + e3[1] * b[1] + e3[2] * b[2];
-        Y1 = e1[0] * Y[0] + e1[1] * Y[1] + e1[2] * Y[2];
-        Y2 = e2[0] * Y[0] + e2[1] * Y[1] + e2[2] * Y[2];
-        Y3 = e3[0] * Y[0] + e3[1] * Y[1] + e3[2] * Y[2];
-        s2 = x * x + yy * yy; /* = 1 - z^2 */
-        bY = x * Y1 + yy * Y2 + z * Y3;
-        /* A += I - b b^T (upper triangle 00 01 02 11 12 22), y -= (I - b b^T) Y, in frame E */
-        A[0] += 1.0 - x * x;
-        A[1] -= x * yy;
-        A[2] -= x * z;
-        A[3] += 1.0 - yy * yy;
-        A[4] -= yy * z;
-        A[5] += s2;
-        y[0] -= Y1 - x * bY;
-        y[1] -= Y2 - yy * bY;
-        y[2] -= Y3 * s2 - z * (x * Y1 + yy * Y2);
+    for (k = 0; k < 3; ++k) {
+        E[k] = e1[k] * nm;
+        E[6 + k] = e3[k];
     }
-    a00 = A[3] * A[5] - A[4] * A[4];
-    a01 = A[2] * A[4] - A[1] * A[5];
-    a02 = A[1] * A[4] - A[2] * A[3];
-    a11 = A[0] * A[5] - A[2] * A[2];
-    a12 = A[1] * A[2] - A[0] * A[4];
-    a22 = A[0] * A[3] - A[1] * A[1];
-    det = A[0] * a00 + A[1] * a01 + A[2] * a02;
+    E[3] = e3[1] * E[2] - e3[2] * E[1];
+    E[4] = e3[2] * E[0] - e3[0] * E[2];
+    E[5] = e3[0] * E[1] - e3[1] * E[0];
+    for (i = 0; i < ns; ++i) {
+        const double *b = bs + 3 * i;
+        const double x = E[0] * b[0] + E[1] * b[1] + E[2] * b[2];
+        const double y = E[3] * b[0] + E[4] * b[1] + E[5] * b[2];
+        const double z = E[6] * b[0] + E[7] * b[1] + E[8] * b[2];
+        const double s2 = x * x + y * y; /* = 1 - z^2 */
+        F->x[i] = x;
+        F->y[i] = y;
+        F->z[i] = z;
+        F->s2[i] = s2;
+        /* A += I - b b^T (upper triangle 00 01 02 11 12 22), in frame E */
+        A[0] += 1.0 - x * x;
+        A[1] -= x * y;
+        A[2] -= x * z;
+        A[3] += 1.0 - y * y;
+        A[4] -= y * z;
+        A[5] += s2;
+    }
+    F->adj[0] = A[3] * A[5] - A[4] * A[4];
+    F->adj[1] = A[2] * A[4] - A[1] * A[5];
+    F->adj[2] = A[1] * A[4] - A[2] * A[3];
+    F->adj[3] = A[0] * A[5] - A[2] * A[2];
+    F->adj[4] = A[1] * A[2] - A[0] * A[4];
+    F->adj[5] = A[0] * A[3] - A[1] * A[1];
+    det = A[0] * F->adj[0] + A[1] * F->adj[1] + A[2] * F->adj[2];
     tr = A[0] + A[3] + A[5];
     if (!(det > 1e-15 * tr * tr * tr)) return;
-    inv = 1.0 / det;
-    tp[0] = (a00 * y[0] + a01 * y[1] + a02 * y[2]) * inv;
-    tp[1] = (a01 * y[0] + a11 * y[1] + a12 * y[2]) * inv;
-    tp[2] = (a02 * y[0] + a12 * y[1] + a22 * y[2]) * inv;
-    for (k = 0; k < 3; ++k) tn[k] = e1[k] * tp[0] + e2[k] * tp[1] + e3[k] * tp[2];
+    F->inv = 1.0 / det;
+    F->ok = 1;
+}
+
+/* t for rotation R: y = -sum (I - b b^T) R P_i in frame E, t = E^T A^-1 y; t unchanged if singular / not finite */
+static void refit_apply(const refit_frame *F, const double *Ps, int ns, const double R[9], double t[3])
+{
+    double RE[9], y0 = 0.0, y1 = 0.0, y2 = 0.0, tp[3], tn[3];
+    const double *E = F->E, *a = F->adj;
+    int i, r, c;
+    if (!F->ok) return;
+    /* rows of E R: Y1 = e1 . (R P) = (E R)_0 . P, ... */
+    for (r = 0; r < 3; ++r)
+        for (c = 0; c < 3; ++c) RE[3 * r + c] = E[3 * r] * R[c] + E[3 * r + 1] * R[3 + c] + E[3 * r + 2] * R[6 + c];
+    for (i = 0; i < ns; ++i) {
+        const double *P = Ps + 3 * i;
+        const double x = F->x[i], yy = F->y[i], z = F->z[i];
+        const double Y1 = RE[0] * P[0] + RE[1] * P[1] + RE[2] * P[2];
+        const double Y2 = RE[3] * P[0] + RE[4] * P[1] + RE[5] * P[2];
+        const double Y3 = RE[6] * P[0] + RE[7] * P[1] + RE[8] * P[2];
+        const double xy = x * Y1 + yy * Y2, bY = xy + z * Y3;
+        y0 -= Y1 - x * bY;
+        y1 -= Y2 - yy * bY;
+        y2 -= Y3 * F->s2[i] - z * xy;
+    }
+    tp[0] = (a[0] * y0 + a[1] * y1 + a[2] * y2) * F->inv;
+    tp[1] = (a[1] * y0 + a[3] * y1 + a[4] * y2) * F->inv;
+    tp[2] = (a[2] * y0 + a[4] * y1 + a[5] * y2) * F->inv;
+    for (r = 0; r < 3; ++r) tn[r] = E[r] * tp[0] + E[3 + r] * tp[1] + E[6 + r] * tp[2];
     if (isfinite(tn[0]) && isfinite(tn[1]) && isfinite(tn[2])) {
         t[0] = tn[0];
         t[1] = tn[1];
@@ -271,15 +312,13 @@ static int chol6(double A[36], const double y[6], double x[6])
 }
 
 /* tangent-plane cost sum |(b x X)/(b . X)|^2; inf if a point is not in front along its bearing */
-static double gn_cost(const op_pose_target *tg, const double *bn, const unsigned char *seen,
-                      const double R[9], const double t[3])
+static double gn_cost(const double *Ps, const double *bs, int ns, const double R[9], const double t[3])
 {
     double c = 0.0, X[3], z, cx, cy, cz;
     int i;
-    for (i = 0; i < tg->n; ++i) {
-        const double *b = bn + 3 * i;
-        if (!seen[i]) continue;
-        xform(R, t, tg->P + 3 * i, X);
+    for (i = 0; i < ns; ++i) {
+        const double *b = bs + 3 * i;
+        xform(R, t, Ps + 3 * i, X);
         z = b[0] * X[0] + b[1] * X[1] + b[2] * X[2];
         if (!(z > 0.0)) return INFINITY;
         cx = b[1] * X[2] - b[2] * X[1];
@@ -290,18 +329,16 @@ static double gn_cost(const op_pose_target *tg, const double *bn, const unsigned
     return c;
 }
 
-static void gauss_newton(const op_pose_target *tg, const double *bn, const unsigned char *seen,
-                         double R[9], double t[3])
+static void gauss_newton(const double *Ps, const double *bs, int ns, double R[9], double t[3])
 {
     int it, i, r, c, k;
-    double cost = gn_cost(tg, bn, seen, R, t);
+    double cost = gn_cost(Ps, bs, ns, R, t);
     for (it = 0; it < OP_POSE_GN_MAX_ITER && isfinite(cost); ++it) {
         double JtJ[36] = {0}, Jtr[6] = {0}, dx[6], Rn[9], tn[3], E[9];
         double Y[3], X[3], z, res[3], D[9], J[18], th2, th, s, cc, w[3], newcost, step2;
-        for (i = 0; i < tg->n; ++i) {
-            const double *b = bn + 3 * i;
-            if (!seen[i]) continue;
-            xform(R, t, tg->P + 3 * i, X);
+        for (i = 0; i < ns; ++i) {
+            const double *b = bs + 3 * i;
+            xform(R, t, Ps + 3 * i, X);
             for (r = 0; r < 3; ++r) Y[r] = X[r] - t[r];
             z = b[0] * X[0] + b[1] * X[1] + b[2] * X[2];
             res[0] = (b[1] * X[2] - b[2] * X[1]) / z;
@@ -365,7 +402,7 @@ static void gauss_newton(const op_pose_target *tg, const double *bn, const unsig
             for (c = 0; c < 3; ++c)
                 Rn[3 * r + c] = E[3 * r] * R[c] + E[3 * r + 1] * R[3 + c] + E[3 * r + 2] * R[6 + c];
         for (r = 0; r < 3; ++r) tn[r] = t[r] + dx[3 + r];
-        newcost = gn_cost(tg, bn, seen, Rn, tn);
+        newcost = gn_cost(Ps, bs, ns, Rn, tn);
         if (!(newcost <= cost * (1.0 + POSE_GN_COST_SLACK))) break; /* diverging: keep the last pose */
         for (k = 0; k < 9; ++k) R[k] = Rn[k];
         for (k = 0; k < 3; ++k) t[k] = tn[k];
@@ -376,17 +413,23 @@ static void gauss_newton(const op_pose_target *tg, const double *bn, const unsig
     }
 }
 
+/* the top OP_POSE_TRIPLE_TRIES (= 3) triples by score, ties in target order: (s, m) goes before (S, M) */
+#define POSE_BEFORE(s, m, S, M) ((s) > (S) || ((s) == (S) && (m) < (M)))
+
 int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned char *visible, int flags,
                      double R[9], double t[3], int triple[3], int *n_candidates, double *residual_rad,
                      double *residuals_rad)
 {
-    double bn[3 * OP_POSE_MAX_POINTS];
-    unsigned char seen[OP_POSE_MAX_POINTS];
-    int order[OP_POSE_TRIPLE_TRIES];
-    double oscore[OP_POSE_TRIPLE_TRIES];
-    int n, i, k, m, nseen = 0, ntry = 0, used = -1, ijk[3];
+    double bn[3 * OP_POSE_MAX_POINTS];  /* normalised bearings, by emitter */
+    double bs[3 * OP_POSE_MAX_POINTS];  /* the same, packed over the seen emitters */
+    double Ps[3 * OP_POSE_MAX_POINTS];  /* body positions, packed likewise */
+    int idx[OP_POSE_MAX_POINTS];        /* seen emitters */
+    int n, i, k, a, nseen = 0, ntry, used = -1, ijk[3] = {-1, -1, -1};
     unsigned smask = 0;
     double R0[9], t0[3];
+    /* best three triples so far (score, index) */
+    double s0 = -1.0, s1 = -1.0, s2 = -1.0;
+    int o[3] = {OP_POSE_MAX_TRIPLES, OP_POSE_MAX_TRIPLES, OP_POSE_MAX_TRIPLES};
 
     *n_candidates = 0;
     if (!tg || tg->n < 4) {
@@ -398,7 +441,6 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
     for (i = 0; i < n; ++i) {
         const double *fi = f + 3 * i;
         double nn;
-        seen[i] = 0;
         if (visible && !visible[i]) continue;
         if (isnan(fi[0]) || isnan(fi[1]) || isnan(fi[2])) continue;
         nn = sqrt(fi[0] * fi[0] + fi[1] * fi[1] + fi[2] * fi[2]);
@@ -407,46 +449,62 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
             return 0;
         }
         nn = 1.0 / nn;
-        for (k = 0; k < 3; ++k) bn[3 * i + k] = fi[k] * nn;
-        seen[i] = 1;
+        for (k = 0; k < 3; ++k) {
+            bn[3 * i + k] = bs[3 * nseen + k] = fi[k] * nn;
+            Ps[3 * nseen + k] = tg->P[3 * i + k];
+        }
+        idx[nseen++] = i;
         smask |= 1u << i;
-        ++nseen;
     }
     if (nseen < 4) {
         fail_out(n, R, t, triple, residual_rad, residuals_rad);
         return 0;
     }
-    /* 2. best-conditioned seen triples: largest bearing-triangle area, stable order on ties */
-    for (m = 0; m < tg->ntriples; ++m) {
-        const op_pose_triple *T;
-        double sc;
-        int pos;
-        if ((tg->tmask[m] & smask) != tg->tmask[m]) continue;
-        T = &tg->tr[m];
-        sc = tri_score(bn + 3 * T->i, bn + 3 * T->j, bn + 3 * T->k);
-        pos = ntry;
-        while (pos > 0 && oscore[pos - 1] < sc) --pos;
-        if (pos >= OP_POSE_TRIPLE_TRIES) continue;
-        for (k = (ntry < OP_POSE_TRIPLE_TRIES ? ntry : OP_POSE_TRIPLE_TRIES - 1); k > pos; --k) {
-            order[k] = order[k - 1];
-            oscore[k] = oscore[k - 1];
+    /* 2. best-conditioned seen triples: largest bearing-triangle area, ties in target order; only the
+     *    triples whose right-angle vertex is seen are looked at */
+    for (a = 0; a < nseen; ++a) {
+        const int j = idx[a], qend = tg->vstart[j + 1];
+        int q;
+        for (q = tg->vstart[j]; q < qend; ++q) {
+            const int m = tg->vtri[q];
+            const unsigned char *tj = tg->tijk + 3 * m;
+            double sc;
+            if ((tg->tmask[m] & smask) != tg->tmask[m]) continue;
+            sc = tri_score(bn + 3 * tj[0], bn + 3 * tj[1], bn + 3 * tj[2]);
+            if (!POSE_BEFORE(sc, m, s2, o[2])) continue;
+            if (POSE_BEFORE(sc, m, s1, o[1])) {
+                s2 = s1;
+                o[2] = o[1];
+                if (POSE_BEFORE(sc, m, s0, o[0])) {
+                    s1 = s0;
+                    o[1] = o[0];
+                    s0 = sc;
+                    o[0] = m;
+                } else {
+                    s1 = sc;
+                    o[1] = m;
+                }
+            } else {
+                s2 = sc;
+                o[2] = m;
+            }
         }
-        order[pos] = m;
-        oscore[pos] = sc;
-        if (ntry < OP_POSE_TRIPLE_TRIES) ++ntry;
     }
+    ntry = (o[0] < OP_POSE_MAX_TRIPLES) + (o[1] < OP_POSE_MAX_TRIPLES) + (o[2] < OP_POSE_MAX_TRIPLES);
     /* 3-4. tailored P3P on the triples in that order; candidate that best explains the others */
-    for (m = 0; m < ntry && used < 0; ++m) {
-        const op_pose_triple *T = &tg->tr[order[m]];
+    for (k = 0; k < ntry && used < 0; ++k) {
+        const op_pose_triple *T = &tg->tr[o[k]];
         double f9[9], Rc[36], tc[12];
-        int ns;
-        for (k = 0; k < 3; ++k) {
-            f9[k] = bn[3 * T->i + k];
-            f9[3 + k] = bn[3 * T->j + k];
-            f9[6 + k] = bn[3 * T->k + k];
+        int oth[OP_POSE_MAX_POINTS], no = 0, ns, c;
+        for (c = 0; c < 3; ++c) {
+            f9[c] = bn[3 * T->i + c];
+            f9[3 + c] = bn[3 * T->j + c];
+            f9[6 + c] = bn[3 * T->k + c];
         }
+        for (a = 0; a < nseen; ++a)
+            if (!((T->mask >> idx[a]) & 1u)) oth[no++] = idx[a];
         ns = T->square ? op_p3p_kneip_square(f9, T->a, Rc, tc) : op_p3p_kneip_orthogonal(f9, &T->geo, Rc, tc);
-        if (pick_candidate(T->Pc, n, bn, seen, T->i, T->j, T->k, Rc, tc, ns, T->R_bc, T->t_bc, R0, t0)) {
+        if (pick_candidate(T->Pc, oth, no, bn, Rc, tc, ns, T->R_bc, T->t_bc, R0, t0)) {
             used = 1;
             ijk[0] = T->i;
             ijk[1] = T->j;
@@ -457,13 +515,11 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
     if (ntry == 0) {
         /* no right-angle triple seen: general Kneip on the seen triple of largest bearing-triangle area */
         double f9[9], P9[9], Rc[36], tc[12], bestsc = -1.0;
-        int a, b, c, ns, g[3] = {-1, -1, -1};
-        for (a = 0; a < n; ++a) {
-            if (!seen[a]) continue;
-            for (b = a + 1; b < n; ++b) {
-                if (!seen[b]) continue;
-                for (c = b + 1; c < n; ++c) {
-                    double sc = seen[c] ? tri_score(bn + 3 * a, bn + 3 * b, bn + 3 * c) : -1.0;
+        int b, c, ns, g[3] = {0, 1, 2}, oth[OP_POSE_MAX_POINTS], no = 0;
+        for (a = 0; a < nseen; ++a)
+            for (b = a + 1; b < nseen; ++b)
+                for (c = b + 1; c < nseen; ++c) {
+                    double sc = tri_score(bs + 3 * a, bs + 3 * b, bs + 3 * c);
                     if (sc > bestsc) {
                         bestsc = sc;
                         g[0] = a;
@@ -471,17 +527,17 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
                         g[2] = c;
                     }
                 }
-            }
-        }
         for (a = 0; a < 3; ++a)
             for (k = 0; k < 3; ++k) {
-                f9[3 * a + k] = bn[3 * g[a] + k];
-                P9[3 * a + k] = tg->P[3 * g[a] + k];
+                f9[3 * a + k] = bs[3 * g[a] + k];
+                P9[3 * a + k] = Ps[3 * g[a] + k];
             }
+        for (a = 0; a < nseen; ++a)
+            if (a != g[0] && a != g[1] && a != g[2]) oth[no++] = idx[a];
         ns = op_p3p_kneip(f9, P9, Rc, tc);
-        if (pick_candidate(tg->P, n, bn, seen, g[0], g[1], g[2], Rc, tc, ns, 0, 0, R0, t0)) {
+        if (pick_candidate(tg->P, oth, no, bn, Rc, tc, ns, 0, 0, R0, t0)) {
             used = 1;
-            for (k = 0; k < 3; ++k) ijk[k] = g[k];
+            for (k = 0; k < 3; ++k) ijk[k] = idx[g[k]];
             *n_candidates = ns;
         }
     }
@@ -493,26 +549,27 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
     /* 5. OLAE over every seen emitter, each placed along its bearing at the depth nearest the prediction
      *    (ch. V.A), then the translation refitted for OLAE's rotation; OP_POSE_OLAE_PASSES passes, each
      *    placing the points from the previous pass's pose.  OLAE is solved relative to the last rotation
-     *    R0 (no CRP singularity): the placed points are turned by R0^T, R = R0 R'', t = R0 t''. */
+     *    R0 (no CRP singularity): the placed points are turned by R0^T, R = R0 R'', t = R0 t''.
+     *    The body side (centroid cb, centred points q, B = sum q q^T) and the refit's normal matrix
+     *    depend only on which emitters are seen and on the bearings: set up once per frame. */
     {
-        double cb[3] = {0, 0, 0}, B[9], inv = 1.0 / nseen;
+        double cb[3] = {0, 0, 0}, B[9], q[3 * OP_POSE_MAX_POINTS], inv = 1.0 / nseen;
         double b00 = 0, b01 = 0, b02 = 0, b11 = 0, b12 = 0, b22 = 0;
+        refit_frame F;
         int pass;
-        for (i = 0; i < n; ++i)
-            if (seen[i]) {
-                cb[0] += tg->P[3 * i];
-                cb[1] += tg->P[3 * i + 1];
-                cb[2] += tg->P[3 * i + 2];
-            }
+        for (a = 0; a < nseen; ++a) {
+            cb[0] += Ps[3 * a];
+            cb[1] += Ps[3 * a + 1];
+            cb[2] += Ps[3 * a + 2];
+        }
         cb[0] *= inv;
         cb[1] *= inv;
         cb[2] *= inv;
-        for (i = 0; i < n; ++i) {
-            double q0, q1, q2;
-            if (!seen[i]) continue;
-            q0 = tg->P[3 * i] - cb[0];
-            q1 = tg->P[3 * i + 1] - cb[1];
-            q2 = tg->P[3 * i + 2] - cb[2];
+        for (a = 0; a < nseen; ++a) {
+            const double q0 = Ps[3 * a] - cb[0], q1 = Ps[3 * a + 1] - cb[1], q2 = Ps[3 * a + 2] - cb[2];
+            q[3 * a] = q0;
+            q[3 * a + 1] = q1;
+            q[3 * a + 2] = q2;
             b00 += q0 * q0;
             b01 += q0 * q1;
             b02 += q0 * q2;
@@ -526,53 +583,51 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
         B[4] = b11;
         B[5] = B[7] = b12;
         B[8] = b22;
+        if (!op_olae_spans_plane(B)) {
+            fail_out(n, R, t, triple, residual_rad, residuals_rad);
+            return 0;
+        }
+        refit_setup(bs, nseen, &F);
         for (pass = 0; pass < OP_POSE_OLAE_PASSES; ++pass) {
-            /* placed points in the R0 frame: u_i = R0^T (r_i b_i), r_i = (R0 P_i + t0) . b_i */
+            /* placed points in the R0 frame: u_i = R0^T (r_i b_i) = r_i c_i with c_i = R0^T b_i and
+             * r_i = (R0 P_i + t0) . b_i = P_i . c_i + t0 . b_i */
             double u[3 * OP_POSE_MAX_POINTS], cu[3] = {0, 0, 0}, A[9], C[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
             double a00 = 0, a01 = 0, a02 = 0, a11 = 0, a12 = 0, a22 = 0, Rp[9], tp[3];
-            for (i = 0; i < n; ++i) {
-                const double *b = bn + 3 * i;
-                double X[3], rr, v0, v1, v2;
-                if (!seen[i]) continue;
-                xform(R0, t0, tg->P + 3 * i, X);
-                rr = X[0] * b[0] + X[1] * b[1] + X[2] * b[2];
-                v0 = rr * b[0];
-                v1 = rr * b[1];
-                v2 = rr * b[2];
-                u[3 * i] = R0[0] * v0 + R0[3] * v1 + R0[6] * v2;
-                u[3 * i + 1] = R0[1] * v0 + R0[4] * v1 + R0[7] * v2;
-                u[3 * i + 2] = R0[2] * v0 + R0[5] * v1 + R0[8] * v2;
-                cu[0] += u[3 * i];
-                cu[1] += u[3 * i + 1];
-                cu[2] += u[3 * i + 2];
+            for (a = 0; a < nseen; ++a) {
+                const double *b = bs + 3 * a, *P = Ps + 3 * a, *qa = q + 3 * a;
+                const double c0 = R0[0] * b[0] + R0[3] * b[1] + R0[6] * b[2];
+                const double c1 = R0[1] * b[0] + R0[4] * b[1] + R0[7] * b[2];
+                const double c2 = R0[2] * b[0] + R0[5] * b[1] + R0[8] * b[2];
+                const double rr = (P[0] * c0 + P[1] * c1 + P[2] * c2) + (t0[0] * b[0] + t0[1] * b[1] + t0[2] * b[2]);
+                const double u0 = rr * c0, u1 = rr * c1, u2 = rr * c2;
+                u[3 * a] = u0;
+                u[3 * a + 1] = u1;
+                u[3 * a + 2] = u2;
+                cu[0] += u0;
+                cu[1] += u1;
+                cu[2] += u2;
+                /* C = sum (u - cu) q^T = sum u q^T, the q being centred */
+                C[0] += u0 * qa[0];
+                C[1] += u0 * qa[1];
+                C[2] += u0 * qa[2];
+                C[3] += u1 * qa[0];
+                C[4] += u1 * qa[1];
+                C[5] += u1 * qa[2];
+                C[6] += u2 * qa[0];
+                C[7] += u2 * qa[1];
+                C[8] += u2 * qa[2];
             }
             cu[0] *= inv;
             cu[1] *= inv;
             cu[2] *= inv;
-            for (i = 0; i < n; ++i) {
-                double w0, w1, w2, q0, q1, q2;
-                if (!seen[i]) continue;
-                w0 = u[3 * i] - cu[0];
-                w1 = u[3 * i + 1] - cu[1];
-                w2 = u[3 * i + 2] - cu[2];
-                q0 = tg->P[3 * i] - cb[0];
-                q1 = tg->P[3 * i + 1] - cb[1];
-                q2 = tg->P[3 * i + 2] - cb[2];
+            for (a = 0; a < nseen; ++a) {
+                const double w0 = u[3 * a] - cu[0], w1 = u[3 * a + 1] - cu[1], w2 = u[3 * a + 2] - cu[2];
                 a00 += w0 * w0;
                 a01 += w0 * w1;
                 a02 += w0 * w2;
                 a11 += w1 * w1;
                 a12 += w1 * w2;
                 a22 += w2 * w2;
-                C[0] += w0 * q0;
-                C[1] += w0 * q1;
-                C[2] += w0 * q2;
-                C[3] += w1 * q0;
-                C[4] += w1 * q1;
-                C[5] += w1 * q2;
-                C[6] += w2 * q0;
-                C[7] += w2 * q1;
-                C[8] += w2 * q2;
             }
             A[0] = a00;
             A[1] = A[3] = a01;
@@ -580,37 +635,41 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
             A[4] = a11;
             A[5] = A[7] = a12;
             A[8] = a22;
-            if (!op_olae_from_moments(A, B, C, cb, cu, 0, Rp, tp)) {
+            if (!op_olae_rotation_from_moments(A, B, C, Rp)) {
                 fail_out(n, R, t, triple, residual_rad, residuals_rad);
                 return 0;
             }
-            for (i = 0; i < 3; ++i)
+            /* t'' = cu - R'' cb; R = R0 R'', t = R0 t'' (kept if the refit is singular) */
+            for (i = 0; i < 3; ++i) tp[i] = cu[i] - (Rp[3 * i] * cb[0] + Rp[3 * i + 1] * cb[1] + Rp[3 * i + 2] * cb[2]);
+            for (i = 0; i < 3; ++i) {
                 for (k = 0; k < 3; ++k)
                     R[3 * i + k] = R0[3 * i] * Rp[k] + R0[3 * i + 1] * Rp[3 + k] + R0[3 * i + 2] * Rp[6 + k];
-            for (i = 0; i < 3; ++i) t[i] = R0[3 * i] * tp[0] + R0[3 * i + 1] * tp[1] + R0[3 * i + 2] * tp[2];
-            refit_translation(tg, bn, seen, R, t);
+                t[i] = R0[3 * i] * tp[0] + R0[3 * i + 1] * tp[1] + R0[3 * i + 2] * tp[2];
+            }
+            refit_apply(&F, Ps, nseen, R, t);
+            if (!(isfinite(t[0]) && isfinite(t[1]) && isfinite(t[2]))) {
+                fail_out(n, R, t, triple, residual_rad, residuals_rad);
+                return 0;
+            }
             for (k = 0; k < 9; ++k) R0[k] = R[k];
             for (k = 0; k < 3; ++k) t0[k] = t[k];
         }
     }
     /* 6. optional Gauss-Newton on the bearing error */
-    if (flags & OP_POSE_GAUSS_NEWTON) gauss_newton(tg, bn, seen, R, t);
+    if (flags & OP_POSE_GAUSS_NEWTON) gauss_newton(Ps, bs, nseen, R, t);
     /* 7. angular residuals */
     {
         double X[3], cx, cy, cz, z, ss = 0.0, e;
-        for (i = 0; i < n; ++i) {
-            const double *b = bn + 3 * i;
-            if (!seen[i]) {
-                residuals_rad[i] = NAN;
-                continue;
-            }
-            xform(R, t, tg->P + 3 * i, X);
+        for (i = 0; i < n; ++i) residuals_rad[i] = NAN;
+        for (a = 0; a < nseen; ++a) {
+            const double *b = bs + 3 * a;
+            xform(R, t, Ps + 3 * a, X);
             z = b[0] * X[0] + b[1] * X[1] + b[2] * X[2];
             cx = b[1] * X[2] - b[2] * X[1];
             cy = b[2] * X[0] - b[0] * X[2];
             cz = b[0] * X[1] - b[1] * X[0];
             e = angle_of(sqrt(cx * cx + cy * cy + cz * cz), z);
-            residuals_rad[i] = e;
+            residuals_rad[idx[a]] = e;
             ss += e * e;
         }
         *residual_rad = sqrt(ss / nseen);

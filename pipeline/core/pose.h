@@ -62,6 +62,10 @@ typedef struct {
     int ntriples;
     double P[3 * OP_POSE_MAX_POINTS];   /* body positions */
     unsigned tmask[OP_POSE_MAX_TRIPLES];  /* tr[m].mask, packed: the per-frame scan stays in cache */
+    unsigned char tijk[3 * OP_POSE_MAX_TRIPLES]; /* tr[m].i, .j, .k, packed likewise */
+    /* the triples with the right angle at emitter j, in target order: vtri[vstart[j] .. vstart[j + 1]) */
+    unsigned char vstart[OP_POSE_MAX_POINTS + 1];
+    unsigned char vtri[OP_POSE_MAX_TRIPLES];
     op_pose_triple tr[OP_POSE_MAX_TRIPLES];
 } op_pose_target;
 
