@@ -5,28 +5,31 @@ colour ``(H, W, 3)`` (channel order as stored, RGB for frames read by
 :mod:`pipeline.sequence`).  Detection runs on the per-pixel channel maximum,
 so a pure-blue emitter is as visible as a white one.
 
-How it stays fast (full-frame search on 1024x1024 in about a millisecond):
+How it works (full-frame search on 1024x1024 in a few milliseconds of Python):
 
-1. *Threshold from the frame's own statistics*: background = median and noise
-   = 1.4826 x MAD of a sparse subsample (every 4th row and column); the
-   threshold is ``background + max(k_sigma * noise, min_contrast * full_scale)``.
-2. *Coarse pre-scan*: an exact block maximum over ``cell x cell`` blocks
-   (strided ``np.maximum``, no full-frame labelling).  A block whose maximum
-   is above threshold holds part of a spot; touching hot blocks are grouped
-   (connected components on the tiny block map) into candidate windows.
-   Max-pooling cannot miss a pixel above threshold, so this is exact, not a
-   heuristic.
-3. *Exact work in small windows*: threshold, connected components, size and
-   shape gates, and the centroid: intensity weighted, background (median of
-   the window's border ring) subtracted, over the component grown by ``pad``
-   pixels so the faint wings of the PSF are not cut off (cutting them biases
-   the centroid towards the brightest pixel).  Components cut by a window
-   edge are re-measured in a grown window.
+1. *Threshold from the frame's own statistics*: background = median and noise = the clipped standard
+   deviation of a sparse subsample (every 4th row and column); the threshold is
+   ``background + max(k_sigma * noise, min_contrast * full_scale)``.
+2. *Coarse pre-scan*: an exact block maximum over ``cell x cell`` blocks (strided ``np.maximum``, no
+   full-frame labelling).  A block whose maximum is above threshold holds part of a spot; touching hot
+   blocks are grouped (connected components on the tiny block map) into candidate windows.
+   Max-pooling cannot miss a pixel above threshold, so this is exact, not a heuristic.
+3. *Exact work in small windows*: a pixelwise background (:func:`background`: the maximum of grey
+   openings with line segments in 8 directions, which removes spots but keeps the sunlit body with its
+   edges and corners), spots = 3x3 maxima of the residual above threshold, connected components for the
+   size gate, a Gaussian-windowed centroid as the start, second moments for the shape gate, colour.
+4. *Final positions*: a least-squares fit of a Gaussian spot plus a background plane to the raw pixels
+   within ``fit_radius`` (all lone spots of a frame in one batched Gauss-Newton; spots closer than
+   ``group_distance`` fitted jointly).  The plane absorbs the sunlit body next to an emitter at a box
+   corner far better than any background subtracted beforehand.  Saturated spots keep the windowed
+   centroid.  Spots near a window edge are re-measured in a window centred on them.
 
-When tracking, :func:`detect` takes ``windows`` (boxes around predicted
-positions, see :func:`windows_around`) and skips steps 1-2 except for the
-threshold, which it then estimates from the windows themselves if no frame
-statistics are given.
+When tracking, :func:`detect` takes ``windows`` (boxes around predicted positions, see
+:func:`windows_around`), skips steps 1-2 and takes the threshold from the windows' border pixels; for
+RGB frames the channel maximum is then computed inside the windows only.
+
+Known limit: an emitter must outshine the sunlit body around it.  Where the lit face is about as
+bright as the spot (the renderer's default sun at 10-15 m), the face's corner is found instead.
 
 Pixels follow OpenCV: the centre of the top-left pixel is (0, 0).
 """

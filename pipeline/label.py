@@ -15,8 +15,12 @@ Three ways, tried in this order by :mod:`pipeline.track`:
    tailored P3P per distinct leg pair ``(a, b)`` (the canonical solution depends
    only on the legs; each target triple with those legs is then one matrix
    product away).  Each candidate pose is verified by projecting every emitter
-   and counting the blobs it explains (inliers, one blob per emitter); the
-   winner has the most inliers, then the fewest emitters that should be visible
+   and counting the blobs it explains within ``gate_px`` (inliers; one blob per
+   emitter; an emitter the pose puts outside its emission cone or behind the
+   body explains nothing).  The best ``refine_top`` distinct labellings are then
+   refined (pose from their labels with the Gauss-Newton finish, re-association,
+   once more) and must reproject every label within ``refine_gate_px``; the
+   winner has the most labels, then the fewest emitters that should be visible
    but are not explained, then the lowest reprojection error.
 
 Bounding the search: only the ``max_search_blobs`` brightest blobs (default 10)
@@ -25,7 +29,9 @@ blobs there are ``m (m-1) (m-2)`` ordered triples (720 for 10), times 24
 oriented target triples (3U, 1U) times up to 4 P3P roots, so the worst case is
 about 70 000 hypotheses, verified in vectorised NumPy in tens of ms.  A stage
 stops the search when its winner explains every emitter it predicts visible.
-Blobs beyond the cap still count as inliers during verification.
+Blobs beyond the triple cap still count as inliers during verification, up to
+``max_verify_blobs`` (30) of them; verification runs in chunks of 4096
+hypotheses, so memory stays bounded (about 8 MB) whatever the blob count.
 
 Symmetric targets without identity codes (the plain 1U and 3U presets: 8
 identical vertex emitters on a box) are labelled only up to the body's
@@ -55,6 +61,8 @@ class LabelConfig:
     colour_tol: largest distance between a blob's and an emitter's normalised colour (0..~1.4).
     refine_top: this many of the best distinct labellings are refined (Gauss-Newton pose) and re-scored.
     refine_gate_px: after refinement, every labelled emitter must reproject this close to its blob.
+    max_verify_blobs: at most this many (brightest) blobs can explain an emitter during the search.
+    cone_margin_deg: emission cones widened by this to explain a blob, narrowed by it to count as missing.
     """
 
     gate_px: float = 3.0
@@ -63,6 +71,7 @@ class LabelConfig:
     min_inliers: int = 4
     colour_tol: float = 0.5
     refine_top: int = 6
+    max_verify_blobs: int = 30
     cone_margin_deg: float = 10.0
     refine_gate_px: float = 1.0
 
@@ -336,6 +345,8 @@ def search(target: Target, camera: Camera, uv: np.ndarray, bearings: np.ndarray,
         return none
     if comp is None:
         comp = np.ones((n, N), bool)
+    nv = min(n, cfg.max_verify_blobs)  # blobs that may explain an emitter (brightest first)
+    uv, bearings, comp, n = uv[:nv], bearings[:nv], comp[:nv], nv
     f = 0.5 * (camera.fx + camera.fy)
     gate = cfg.gate_px / f
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -476,11 +487,16 @@ def _search_stage(target, camera, P, xy_all, bearings, comp, m, skip_below, gate
     with np.errstate(divide="ignore", invalid="ignore"):
         proj = Xc[..., :2] / Xc[..., 2:3]
     proj = np.where(front[..., None], proj, 1e6)
-    nb = xy_all.shape[0]
-    d2 = ((proj[:, :, None, :] - xy_all[None, None, :, :]) ** 2).sum(-1)  # (H, N, nb)
-    d2 = np.where(comp.T[None], d2, np.inf)
-    j = np.argmin(d2, axis=2)
-    dmin = np.take_along_axis(d2, j[..., None], axis=2)[..., 0]
+    # nearest compatible blob of every emitter under every hypothesis, in chunks (bounded memory)
+    j = np.empty((H, N), dtype=int)
+    dmin = np.empty((H, N))
+    okc = comp.T[None]
+    for c0 in range(0, H, 4096):
+        d2 = ((proj[c0:c0 + 4096, :, None, :] - xy_all[None, None, :, :]) ** 2).sum(-1)  # (h, N, nb)
+        d2 = np.where(okc, d2, np.inf)
+        jj = np.argmin(d2, axis=2)
+        j[c0:c0 + 4096] = jj
+        dmin[c0:c0 + 4096] = np.take_along_axis(d2, jj[..., None], axis=2)[..., 0]
     vis = expected_visible(target, Rh, th, None, frame_index, cfg.cone_margin_deg)
     # an emitter the hypothesis says is hidden (cone, body) cannot explain a blob
     matched = (dmin < gate * gate) & vis
