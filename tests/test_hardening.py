@@ -377,3 +377,22 @@ def test_core_libfuzzer_smoke(tmp_path):
                        capture_output=True, text=True, env={**SAN_ENV, "OP_FUZZ_SURVEY": "1"}, timeout=600)
     _no_sanitizer_report(r)
     assert r.returncode == 0 and "Done 20000 runs" in r.stderr, r.stderr[-3000:]
+
+
+# ---------------------------------------------------------------- soak smoke: orthopose track, memory flat
+
+def test_track_soak_smoke_memory_stays_flat(tmp_path):
+    """300 frames (the shipped sample re-read in a loop) through ``orthopose track`` with VmRSS sampled:
+    after warm-up the resident memory must not keep growing (generous bound; the long run is in
+    tests/fuzz/README.md)."""
+    sample = os.path.join(ROOT, "data", "sample")
+    if not (os.path.isdir(os.path.join(sample, "frames")) and os.path.exists("/proc/self/status")):
+        pytest.skip("needs data/sample and /proc")
+    sys.path.insert(0, os.path.join(ROOT, "tools"))
+    import soak_track
+
+    res = soak_track.run_soak(sample, 300, "", str(tmp_path), interval=0.2, warmup=0.2)
+    assert res["returncode"] == 0, res["stderr_tail"]
+    assert res["frames_processed"] == 300 and res["frames_with_pose"] > 200
+    assert "growth_after_warmup_mb" in res, res
+    assert res["growth_after_warmup_mb"] < 30.0, res

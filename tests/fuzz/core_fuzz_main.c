@@ -247,6 +247,8 @@ int main(int argc, char **argv)
             g_index = (long long)i;
             make_input(seed, i, g_buf, &g_len);
             op_fuzz_one(g_buf, g_len);
+            if ((i + 1) % 1000000ULL == 0)
+                fprintf(stderr, "%llu inputs, %llu invariant violations so far\n", i + 1, op_fuzz_violations());
         }
         printf("core_fuzz --survey: corpus files replayed %llu, inputs generated %llu (seed %llu), crashes 0, "
                "sanitizer reports 0\n", replayed, n, seed);
