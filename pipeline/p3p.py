@@ -44,9 +44,10 @@ What differs from the original paper's code (all documented in the README):
   ``cot(alpha)`` with one square root (no ``sqrt(1 - c^2)``);
 * the quartic is solved by Ferrari through the resolvent cubic, whose largest
   root (closed form; the C core takes its cube root by a bit estimate and
-  two Halley steps, mirrored here) gets one Newton step; complex root pairs
-  are skipped; then the three depths of every candidate get two Gauss-Newton
-  steps (chord: the Jacobian of the first reused), as Lambda Twist does,
+  two Halley steps, the second folded into Cardano's division, mirrored
+  here) gets one Newton step; complex root pairs
+  are skipped; then the three depths of every candidate get one Gauss-Newton
+  step (a second changed no protocol figure), as Lambda Twist does,
   with the distance residual written ``(l_i - l_j)^2 + l_i l_j |f_i - f_j|^2 -
   d_ij^2`` (no cancellation of range-sized squares, insensitive to the
   last-bit norm of the bearings); a candidate whose depths then miss the
@@ -80,9 +81,9 @@ COS_TOL = 1e-6
 #: polishing: guarded Newton steps on the quartic, Newton steps on the resolvent cubic,
 #: Gauss-Newton steps on the three depths (the C core uses the same counts)
 QUARTIC_NEWTON = 0
-CBRT_HALLEY = 2
+CBRT_HALLEY = 2  # the second folded into Cardano's division (_cardano_root)
 CUBIC_NEWTON = 1
-GN_ITERATIONS = 2
+GN_ITERATIONS = 1
 
 VARIANTS = ("kneip", "kneip_normalized", "kneip_orthogonal", "kneip_square")
 
@@ -212,25 +213,34 @@ def _tau_frame(f):
     c12 = _dot(f1, f2)
     w = np.cross(f1, f2)
     inv_s = 1.0 / np.sqrt(_dot(w, w))  # 1 / sin(beta)
-    tz = w * inv_s[:, None]
-    ty = np.cross(tz, f1)
+    # tz = w / |w|, ty = tz x f1: the scaling by 1 / |w| comes last, as in the C core
     return {
-        "x": _dot(f1, f3), "y": _dot(ty, f3), "z": _dot(tz, f3),
+        "x": _dot(f1, f3), "y": _dot(np.cross(w, f1), f3) * inv_s, "z": _dot(w, f3) * inv_s,
         "b": c12 * inv_s, "inv_s": inv_s,
         "g12": _dot(f1 - f2, f1 - f2), "g23": _dot(f2 - f3, f2 - f3), "g13": _dot(f1 - f3, f1 - f3),
     }
 
 
-def _cbrt_pos(x):
-    """Cube root of ``x >= 0`` as the C core computes it: exponent / 3 bit estimate, Halley steps."""
+def _cardano_root(x, Pt):
+    """Cardano's ``y - Pt / y`` with ``y = cbrt(x)``, ``x >= 0``, as the C core computes it.
+
+    Exponent / 3 bit estimate of the cube root, one Halley step ``y1``; the
+    second Halley step ``y = y1 N / M`` (``N = rho + 2``, ``M = 2 rho + 1``,
+    ``rho = y1^3 / x``) is folded with the division by ``y``:
+    ``y - Pt / y = (y1^2 N^2 - Pt M^2) / (y1 N M)``.  0 for ``x = 0``.
+    """
     x = np.asarray(x, dtype=np.float64)
     pos = x > 0.0
     xs = np.where(pos, x, 1.0)
+    ix = 1.0 / xs
     y = (xs.view(np.uint64) // np.uint64(3) + np.uint64(0x2A9F7893782DA1CE)).view(np.float64)
-    for _ in range(CBRT_HALLEY):
-        y3 = y * y * y
-        y = y * ((y3 + 2.0 * xs) / (2.0 * y3 + xs))
-    return np.where(pos, y, np.where(x == 0.0, 0.0, x))
+    y3 = y * y * y
+    y = y * ((y3 + 2.0 * xs) / (2.0 * y3 + xs))
+    rho = y * y * y * ix
+    N = rho + 2.0
+    M = 2.0 * rho + 1.0
+    v = (y * y * N * N - Pt * M * M) / (y * N * M)
+    return np.where(pos, v, np.where(x == 0.0, 0.0, x))
 
 
 def _cubic_largest_root(B, C, D):
@@ -241,9 +251,8 @@ def _cubic_largest_root(B, C, D):
     Q = (2.0 * ninth * B * Bt - C * third) * B + D
     Pt = P * third
     disc = 0.25 * Q * Q + Pt * Pt * Pt
-    # one real root (disc > 0): stable Cardano, A - P / (3A)
-    A = -np.copysign(_cbrt_pos(0.5 * np.abs(Q) + np.sqrt(np.maximum(disc, 0.0))), Q)
-    z1 = np.where(A != 0.0, A - Pt / np.where(A != 0.0, A, 1.0), 0.0)
+    # one real root (disc > 0): stable Cardano, A - P / (3A) with A = -sgn(Q) cbrt(...)
+    z1 = -np.copysign(_cardano_root(0.5 * np.abs(Q) + np.sqrt(np.maximum(disc, 0.0)), Pt), Q)
     # three real roots (disc <= 0): trigonometric form, largest one
     rr = np.sqrt(np.maximum(-Pt, 0.0))
     cosarg = np.where(rr > 0.0, -0.5 * Q / np.where(rr > 0.0, rr * rr * rr, 1.0), 1.0)
@@ -283,7 +292,8 @@ def _quartic_roots(a4, a3, a2, a1, a0):
     m = np.maximum(m, 0.0)
     s = np.sqrt(2.0 * m)
     use_div = s > 0.0
-    h = np.where(use_div, q / np.where(use_div, 2.0 * s, 1.0),
+    # q / (2 s) written q s / (4 m): the C core's division runs beside the square root
+    h = np.where(use_div, q * s * (0.25 / np.where(use_div, m, 1.0)),
                  np.sqrt(np.maximum((m + 0.5 * p) ** 2 - r, 0.0)))
     base = 0.5 * p + m
     y1, y2, real12 = _quadratic_real_parts(-s, base + h)
@@ -354,16 +364,22 @@ def _depths(fr, roots, real, p1, p2, d12):
     ct = np.clip(roots, -1.0, 1.0)
     num = x * p1 + (ct * p2 - d12 * b) * y  # cot(alpha) = num / den
     den = x * ct * p2 + (d12 - p1) * y
-    hyp = np.sqrt(num * num + den * den)
-    ok &= hyp > 0.0
-    hyp = np.where(ok, hyp, 1.0)
-    sa = np.abs(den) / hyp
-    ca = np.copysign(1.0, den) * num / hyp
-    l1 = d12 * (sa * b + ca)  # |C P1|, sine rule
-    l2 = d12 * sa * inv_s  # |C P2|
-    e1 = p1 - l1 * ca  # P3 - C in the target frame: (e1, e2, +-e3)
-    e2 = p2 - l1 * sa * ct
-    l3 = np.sqrt(e1 * e1 + e2 * e2 + (l1 * sa) ** 2 * (1.0 - ct * ct))
+    h2 = num * num + den * den
+    ok &= h2 > 0.0
+    h2 = np.where(ok, h2, 1.0)
+    # sin(alpha) = sa / h, cos(alpha) = ca / h, h = |(num, den)|; the third depth
+    # needs only 1 / h^2 (in C the square root runs beside the division)
+    ih2 = 1.0 / h2
+    h = np.sqrt(h2)
+    sa = np.abs(den)
+    ca = np.where(den < 0.0, -num, num)
+    q0 = d12 * (sa * b + ca) * ih2  # |C P1| / h, sine rule
+    e1 = p1 - q0 * ca  # P3 - C in the target frame: (e1, e2, +-e3)
+    ls = q0 * sa
+    e2 = p2 - ls * ct
+    l1 = q0 * h
+    l2 = d12 * sa * inv_s * ih2 * h  # |C P2|
+    l3 = np.sqrt(e1 * e1 + e2 * e2 + ls * ls * (1.0 - ct * ct))
     return np.stack([l1, l2, l3], axis=-1), ok
 
 
@@ -387,20 +403,20 @@ def _polish_depths(lam, ok, fr, d2, iterations=None):
                 0.5 * ((l2 - l3) ** 2 + l2 * l3 * g23 - D23),
                 0.5 * ((l1 - l3) ** 2 + l1 * l3 * g13 - D13))
 
-    # half Jacobian J = [[ja, jb, 0], [0, jc, jd], [je, 0, jf]] at the start, inverted
-    # in closed form once and reused by every step (chord method)
+    # half Jacobian J = [[ja, jb, 0], [0, jc, jd], [je, 0, jf]] at the start, solved
+    # by its adjugate (as the C core: no 3x3 inverse formed; reused if iterations > 1)
     l1, l2, l3 = lam[..., 0], lam[..., 1], lam[..., 2]
     ja, jb = l1 - c12 * l2, l2 - c12 * l1
     jc, jd = l2 - c23 * l3, l3 - c23 * l2
     je, jf = l1 - c13 * l3, l3 - c13 * l1
     det = ja * jc * jf + jb * jd * je
     inv = np.where(det != 0.0, 1.0 / np.where(det != 0.0, det, 1.0), 0.0)
-    Ji = np.stack([jc * jf, -jb * jf, jb * jd,
-                   jd * je, ja * jf, -ja * jd,
-                   -jc * je, jb * je, ja * jc], axis=-1).reshape(lam.shape + (3,)) * inv[..., None, None]
     for _ in range(iterations):
-        h = np.stack(half_residuals(lam), axis=-1)
-        lam = lam - np.einsum("...ij,...j->...i", Ji, h)
+        h12, h23, h13 = half_residuals(lam)
+        X = jf * h23 - jd * h13
+        lam = lam - np.stack([(jc * jf * h12 - jb * X) * inv,
+                              (jd * je * h12 + ja * X) * inv,
+                              (jc * (ja * h13 - je * h12) + jb * je * h23) * inv], axis=-1)
     # accept: the three distance equations hold to ACCEPT_TOL (relative), depths > 0
     h12, h23, h13 = half_residuals(lam)
     half_tol = 0.5 * ACCEPT_TOL

@@ -9,16 +9,19 @@
  *  2. quartic in cos(theta), Table 4, *homogenised*: every coefficient times
  *     z^2 (phi1 = x/z, phi2 = y/z), so nothing is divided by z; and factored
  *     into sums of squares, so small coefficients are not cancellation noise.
- *  3. roots: Ferrari through the resolvent cubic (largest root, closed form +
- *     one Newton step), quadratics; complex pairs skipped (OP_QUARTIC_NEWTON
- *     guarded Newton steps on the quartic, 0: the depth polish does it).
+ *  3. roots: Ferrari through the resolvent cubic (largest root, closed form
+ *     with a bit-estimate cube root whose last Halley step is folded into
+ *     Cardano's division, + one Newton step), quadratics; complex pairs
+ *     skipped (OP_QUARTIC_NEWTON guarded Newton steps on the quartic, 0: the
+ *     depth polish does it).
  *  4. per real root c = cos(theta) in [-1, 1]: cot(alpha) = num / den,
  *     sin(alpha) = |den| / h, cos(alpha) = sgn(den) num / h, h = |(num, den)|;
  *     depths l1 = |CP1| = d12 (b sin + cos)(alpha) (sine rule),
  *     l2 = |CP2| = d12 sin(alpha) / sin(beta), l3 = |CP3| in the target frame
  *     (needs sin(theta)^2 only: the sign of theta never matters).
  *  5. Gauss-Newton on |l_i f_i - l_j f_j|^2 = d_ij^2 in the cancellation-free
- *     form (l_i - l_j)^2 + l_i l_j |f_i - f_j|^2 (two chord steps); a candidate whose
+ *     form (l_i - l_j)^2 + l_i l_j |f_i - f_j|^2 (one step: the second changed
+ *     no protocol figure); a candidate whose
  *     relative residual then exceeds 1e-8, or with a depth <= 0, is dropped.
  *  6. pose from the camera-frame points X_i = l_i f_i: the target-frame axes
  *     in the camera are ex = (X2 - X1) / d12, ey = (X3 - X1 - p1 ex) / p2,
@@ -38,7 +41,7 @@
 /* polishing (the NumPy reference uses the same counts) */
 #define OP_QUARTIC_NEWTON 0
 #define OP_CUBIC_NEWTON 1
-#define OP_GN_ITERATIONS 2
+#define OP_GN_ITERATIONS 1 /* op_polish_depths does exactly one */
 
 /* camera-side quantities of one problem */
 typedef struct {
@@ -66,7 +69,7 @@ static double op_dist2(const double *u, const double *v)
 static int op_tau_frame(const double f[9], op_tau *T)
 {
     const double *f1 = f, *f2 = f + 3, *f3 = f + 6;
-    double w[3], tz[3], ty[3], det, inv_s;
+    double w[3], v[3], det, inv_s;
     /* unit to OP_UNIT_TOL; NaN and inf fail these comparisons too */
     if (!(fabs(op_dot(f1, f1) - 1.0) <= OP_UNIT_TOL) || !(fabs(op_dot(f2, f2) - 1.0) <= OP_UNIT_TOL) ||
         !(fabs(op_dot(f3, f3) - 1.0) <= OP_UNIT_TOL))
@@ -74,14 +77,13 @@ static int op_tau_frame(const double f[9], op_tau *T)
     op_cross(f1, f2, w);
     det = op_dot(w, f3);
     if (!(fabs(det) > OP_DET_TOL)) return 0; /* identical, parallel or coplanar bearings */
+    /* tz = w / |w|, ty = tz x f1: y = ((w x f1) . f3) / |w|, z = det / |w|;
+     * the dot products run while the square root and the division do */
+    op_cross(w, f1, v);
     inv_s = 1.0 / sqrt(op_dot(w, w));
-    tz[0] = w[0] * inv_s;
-    tz[1] = w[1] * inv_s;
-    tz[2] = w[2] * inv_s;
-    op_cross(tz, f1, ty);
     T->x = op_dot(f1, f3);
-    T->y = op_dot(ty, f3);
-    T->z = op_dot(tz, f3);
+    T->y = op_dot(v, f3) * inv_s;
+    T->z = det * inv_s;
     T->b = op_dot(f1, f2) * inv_s;
     T->inv_s = inv_s;
     T->g12 = op_dist2(f1, f2);
@@ -90,22 +92,26 @@ static int op_tau_frame(const double f[9], op_tau *T)
     return 1;
 }
 
-/* Cube root of x >= 0: an exponent / 3 bit estimate (a few % off), then two
- * Halley steps (relative error ~1e-12; the resolvent root is Newton-polished
- * after).  About half the time of libm's cbrt. */
-static double op_cbrt_pos(double x)
+/* Cardano's y - Pt / y with y = cbrt(x), x >= 0: the bit estimate, one Halley
+ * step y1, and the second Halley step y = y1 N / M (N = rho + 2, M = 2 rho + 1,
+ * rho = y1^3 / x) folded with the division by y:
+ * y - Pt / y = (y1^2 N^2 - Pt M^2) / (y1 N M), one division instead of two
+ * in a row (1 / x is computed beside the first step).  0 for x = 0. */
+static double op_cardano_root(double x, double Pt)
 {
     uint64_t i;
-    double y, y3;
+    double y, y3, ix, rho, N, M;
     if (!(x > 0.0)) return x > 0.0 || x == 0.0 ? 0.0 : x; /* 0 -> 0, NaN stays NaN */
+    ix = 1.0 / x;
     memcpy(&i, &x, sizeof i);
     i = i / 3u + UINT64_C(0x2A9F7893782DA1CE);
     memcpy(&y, &i, sizeof y);
     y3 = y * y * y;
     y *= (y3 + 2.0 * x) / (2.0 * y3 + x);
-    y3 = y * y * y;
-    y *= (y3 + 2.0 * x) / (2.0 * y3 + x);
-    return y;
+    rho = y * y * y * ix;
+    N = rho + 2.0;
+    M = 2.0 * rho + 1.0;
+    return (y * y * N * N - Pt * M * M) / (y * N * M);
 }
 
 /* Largest real root of m^3 + B m^2 + C m + D: closed form, then Newton. */
@@ -120,8 +126,7 @@ static double op_cubic_largest_root(double B, double C, double D)
     double m;
     int k;
     if (disc > 0.0) { /* one real root: stable Cardano, A - P / (3A) */
-        const double A = -copysign(op_cbrt_pos(0.5 * fabs(Q) + sqrt(disc)), Q);
-        m = (A != 0.0) ? A - Pt / A : 0.0;
+        m = -copysign(op_cardano_root(0.5 * fabs(Q) + sqrt(disc), Pt), Q);
     } else { /* three real roots: the largest, trigonometric form */
         const double rr = sqrt(Pt < 0.0 ? -Pt : 0.0);
         double ca = (rr > 0.0) ? -0.5 * Q / (rr * rr * rr) : 1.0;
@@ -173,7 +178,7 @@ static int op_quartic_real_roots(double A, double B, double C, double D, double 
     if (!(m > 0.0)) m = 0.0; /* also maps NaN to 0: the roots then fail later checks */
     s = sqrt(2.0 * m);
     if (s > 0.0) {
-        h = q / (2.0 * s);
+        h = q * s * (0.25 / m); /* q / (2 s): the division runs beside the square root */
     } else {
         const double e = (m + 0.5 * p) * (m + 0.5 * p) - r;
         h = sqrt(e > 0.0 ? e : 0.0);
@@ -200,64 +205,62 @@ static int op_quartic_real_roots(double A, double B, double C, double D, double 
  * geometry P2 = (d12, 0, 0), P3 = (p1, p2, 0).  0 if unusable. */
 static inline int op_depths(const op_tau *T, double root, double p1, double p2, double d12, double l[3])
 {
-    double ct, num, den, h2, ih, sa, ca, e1, e2, ls;
+    double ct, num, den, h2, ih2, h, sa, ca, q0, e1, e2, ls;
     if (!(fabs(root) <= 1.0 + OP_COS_TOL)) return 0;
     ct = root > 1.0 ? 1.0 : (root < -1.0 ? -1.0 : root);
     num = T->x * p1 + (ct * p2 - d12 * T->b) * T->y; /* cot(alpha) = num / den */
     den = T->x * ct * p2 + (d12 - p1) * T->y;
     h2 = num * num + den * den;
     if (!(h2 > 0.0)) return 0;
-    ih = 1.0 / sqrt(h2);
-    sa = fabs(den) * ih;
-    ca = (den < 0.0 ? -num : num) * ih;
-    l[0] = d12 * (sa * T->b + ca);
-    l[1] = d12 * sa * T->inv_s;
-    e1 = p1 - l[0] * ca;
-    e2 = p2 - l[0] * sa * ct;
-    ls = l[0] * sa;
+    /* sin(alpha) = sa / h, cos(alpha) = ca / h, h = |(num, den)|: the third
+     * depth needs only 1 / h^2, so the square root runs beside the division */
+    ih2 = 1.0 / h2;
+    h = sqrt(h2);
+    sa = fabs(den);
+    ca = den < 0.0 ? -num : num;
+    q0 = d12 * (sa * T->b + ca) * ih2; /* l1 / h */
+    e1 = p1 - q0 * ca;
+    ls = q0 * sa;
+    e2 = p2 - ls * ct;
+    l[0] = q0 * h;
+    l[1] = d12 * sa * T->inv_s * ih2 * h;
     l[2] = sqrt(e1 * e1 + e2 * e2 + ls * ls * (1.0 - ct * ct));
     return 1;
 }
 
-/* Step 5: Gauss-Newton (chord: Jacobian of the first step reused) on the three
- * distance equations (D = squared distances 12, 23, 13) for the k candidates together (independent work the
- * CPU can overlap), then the acceptance test; accepted depth triples are
- * compacted to the front of l, in order.  Returns how many. */
+/* Step 5: OP_GN_ITERATIONS (= 1) Gauss-Newton step on the three distance
+ * equations (D = squared distances 12, 23, 13) for the k candidates, then the
+ * acceptance test; accepted depth triples are compacted to the front of l, in
+ * order.  Returns how many. */
 static inline int op_polish_depths(const op_tau *T, const double D[3], int k, double l[4][3])
 {
     const double c12 = 1.0 - 0.5 * T->g12, c23 = 1.0 - 0.5 * T->g23, c13 = 1.0 - 0.5 * T->g13;
     const double g12 = T->g12, g23 = T->g23, g13 = T->g13;
     const double t12 = 0.5 * OP_ACCEPT_TOL * D[0], t23 = 0.5 * OP_ACCEPT_TOL * D[1],
                  t13 = 0.5 * OP_ACCEPT_TOL * D[2];
-    int it, i, n = 0;
+    int i, n = 0;
     for (i = 0; i < k; i++) {
-        /* half Jacobian [[ja, jb, 0], [0, jc, jd], [je, 0, jf]] at the start,
-         * inverted in closed form once; every step reuses it (chord method).
-         * The candidates are independent: the CPU overlaps them. */
+        /* one Gauss-Newton step: half Jacobian [[ja, jb, 0], [0, jc, jd], [je, 0, jf]]
+         * solved by its adjugate (no 3x3 inverse formed); the candidates are
+         * independent, the CPU overlaps them. */
         double l1 = l[i][0], l2 = l[i][1], l3 = l[i][2];
         const double ja = l1 - c12 * l2, jb = l2 - c12 * l1;
         const double jc = l2 - c23 * l3, jd = l3 - c23 * l2;
         const double je = l1 - c13 * l3, jf = l3 - c13 * l1;
         const double det = ja * jc * jf + jb * jd * je;
         const double inv = (det != 0.0) ? 1.0 / det : 0.0;
-        const double J0 = jc * jf * inv, J1 = -jb * jf * inv, J2 = jb * jd * inv;
-        const double J3 = jd * je * inv, J4 = ja * jf * inv, J5 = -ja * jd * inv;
-        const double J6 = -jc * je * inv, J7 = jb * je * inv, J8 = ja * jc * inv;
-        double h12, h23, h13;
-        for (it = 0;; it++) {
-            h12 = 0.5 * ((l1 - l2) * (l1 - l2) + l1 * l2 * g12 - D[0]);
-            h23 = 0.5 * ((l2 - l3) * (l2 - l3) + l2 * l3 * g23 - D[1]);
-            h13 = 0.5 * ((l1 - l3) * (l1 - l3) + l1 * l3 * g13 - D[2]);
-            if (it == OP_GN_ITERATIONS) break;
-            {
-                const double d1 = J0 * h12 + J1 * h23 + J2 * h13;
-                const double d2 = J3 * h12 + J4 * h23 + J5 * h13;
-                const double d3 = J6 * h12 + J7 * h23 + J8 * h13;
-                l1 -= d1;
-                l2 -= d2;
-                l3 -= d3;
-            }
+        double h12 = 0.5 * ((l1 - l2) * (l1 - l2) + l1 * l2 * g12 - D[0]);
+        double h23 = 0.5 * ((l2 - l3) * (l2 - l3) + l2 * l3 * g23 - D[1]);
+        double h13 = 0.5 * ((l1 - l3) * (l1 - l3) + l1 * l3 * g13 - D[2]);
+        {
+            const double X = jf * h23 - jd * h13;
+            l1 -= (jc * jf * h12 - jb * X) * inv;
+            l2 -= (jd * je * h12 + ja * X) * inv;
+            l3 -= (jc * (ja * h13 - je * h12) + jb * je * h23) * inv;
         }
+        h12 = 0.5 * ((l1 - l2) * (l1 - l2) + l1 * l2 * g12 - D[0]);
+        h23 = 0.5 * ((l2 - l3) * (l2 - l3) + l2 * l3 * g23 - D[1]);
+        h13 = 0.5 * ((l1 - l3) * (l1 - l3) + l1 * l3 * g13 - D[2]);
         /* accept: relative residuals within OP_ACCEPT_TOL, depths > 0; NaN fails */
         if (fabs(h12) <= t12 && fabs(h23) <= t23 && fabs(h13) <= t13 && l1 > 0.0 && l2 > 0.0 && l3 > 0.0) {
             l[n][0] = l1;
@@ -278,6 +281,21 @@ static inline int op_candidates(const op_tau *T, const double c[4], double p1, d
     int i, k = 0;
     for (i = 0; i < nr; i++)
         if (op_depths(T, roots[i], p1, p2, d12, l[k])) k++;
+    return op_polish_depths(T, D, k, l);
+}
+
+/* The same for the canonical right-angle triple (p1 = d12 = 1, p2 = u, squared
+ * distances 1, u^2, 1 + u^2): the constants fold into the inlined steps
+ * (den = u x cos(theta): no (d12 - p1) y term). */
+static int op_candidates_canonical(const op_tau *T, const double c[4], double u, double u2,
+                                   double l[4][3])
+{
+    const double D[3] = {1.0, u2, 1.0 + u2};
+    double roots[4];
+    const int nr = op_quartic_real_roots(c[0], c[1], c[2], c[3], roots);
+    int i, k = 0;
+    for (i = 0; i < nr; i++)
+        if (op_depths(T, roots[i], 1.0, u, 1.0, l[k])) k++;
     return op_polish_depths(T, D, k, l);
 }
 
@@ -466,7 +484,7 @@ static void op_pose_canonical(const double f[9], const double l[3], double inv_u
 int op_p3p_kneip_orthogonal(const double f[9], const op_orthogonal_geometry *g, double R[36], double t[12])
 {
     op_tau T;
-    double c[4], l[4][3], D[3];
+    double c[4], l[4][3];
     int i, n;
     if (!(g->u > 0.0) || !op_tau_frame(f, &T)) return 0;
     {
@@ -480,17 +498,13 @@ int op_p3p_kneip_orthogonal(const double f[9], const op_orthogonal_geometry *g, 
         c[2] = g->m2_inv_u * y * w;
         c[3] = g->minv_u2 * w2;
     }
-    D[0] = 1.0;
-    D[1] = g->d23sq;
-    D[2] = g->d13sq;
-    n = op_candidates(&T, c, 1.0, g->u, 1.0, D, l);
+    n = op_candidates_canonical(&T, c, g->u, g->d23sq, l);
     for (i = 0; i < n; i++) op_pose_canonical(f, l[i], g->inv_u, g->a, R + 9 * i, t + 3 * i);
     return n;
 }
 
 int op_p3p_kneip_square(const double f[9], double a, double R[36], double t[12])
 {
-    const double D[3] = {1.0, 1.0, 2.0};
     op_tau T;
     double c[4], l[4][3];
     int i, n;
@@ -504,7 +518,7 @@ int op_p3p_kneip_square(const double f[9], double a, double R[36], double t[12])
         c[2] = -2.0 * y * w;
         c[3] = -w2;
     }
-    n = op_candidates(&T, c, 1.0, 1.0, 1.0, D, l);
+    n = op_candidates_canonical(&T, c, 1.0, 1.0, l);
     for (i = 0; i < n; i++) op_pose_canonical(f, l[i], 1.0, a, R + 9 * i, t + 3 * i);
     return n;
 }
