@@ -9,10 +9,12 @@ Per-view RMS: sqrt(mean over the view's corners of |reprojection residual|^2), p
 
 Outlier rule (documented, reported): after each calibration let m be the
 median per-view RMS; while the worst view's RMS exceeds
-``max(factor * m, m + margin)`` (defaults 3 and 0.5 px) and dropping it leaves
+``max(factor * m, m + margin)`` (defaults 3 and 0.2 px) and dropping it leaves
 at least the model's minimum number of views, drop that one view and
 calibrate again.  One view at a time, worst first, so a single bad view cannot
-drag good ones out with it.
+drag good ones out with it.  Then single corners with a residual above
+``max(5 x median corner residual, 0.25 px)`` are dropped (a view left with
+fewer than 6 corners is rejected) and the loop runs again, at most 3 times.
 
 1-sigma of every intrinsic: the Gauss-Newton covariance at the optimum,
 ``sigma^2 (J^T J)^-1`` with ``sigma^2 = sum r^2 / (2N - P)`` over all
@@ -57,6 +59,8 @@ class CalibResult:
     sigma_px: float  # residual standard deviation estimate used for cov
     rejected: list = field(default_factory=list)  # dicts: index, rms, threshold, median, reason
     rounds: list = field(default_factory=list)  # per calibration round: n_views, rms, median, worst
+    points: list = field(default_factory=list)  # per used view: the image points kept (n, 2)
+    dropped_corners: dict = field(default_factory=dict)  # detection index -> corners dropped as outliers
 
 
 def theta_of(cam: Camera) -> np.ndarray:
@@ -144,8 +148,19 @@ def evaluate(cam: Camera, obj, img, rvecs, tvecs):
 
 
 def calibrate_views(detections: list, model: str = "plumb_bob", reject: bool = True,
-                    factor: float = 3.0, margin: float = 0.5, min_views: int | None = None) -> CalibResult:
-    """Calibrate from the usable :class:`calib.boards.Detection` objects given."""
+                    factor: float = 3.0, margin: float = 0.2, min_views: int | None = None,
+                    corner_factor: float = 5.0, corner_margin: float = 0.25) -> CalibResult:
+    """Calibrate from the usable :class:`calib.boards.Detection` objects given.
+
+    With ``reject``: outlier views are dropped by the rule in the module
+    docstring; once no view is left to drop, single corners whose residual
+    exceeds ``max(corner_factor x median corner residual, corner_margin)``
+    (a corner half hidden by an occluder, a mis-refined corner in a tiny
+    square) are dropped, a view left with fewer than 6 corners is rejected,
+    and the calibration is run again (at most 3 such passes).
+    """
+    from .boards import MIN_CORNERS
+
     if model not in PARAM_NAMES:
         raise UserError(f"unknown model {model!r}; known: {', '.join(PARAM_NAMES)}")
     need = MIN_VIEWS[model] if min_views is None else max(int(min_views), 1)
@@ -158,17 +173,20 @@ def calibrate_views(detections: list, model: str = "plumb_bob", reject: bool = T
         raise UserError(f"views of different image sizes: {sorted(sizes)}")
     width, height = sizes.pop()
     used = list(ok)
+    keep = {i: np.ones(detections[i].n, bool) for i in ok}
     rejected, rounds = [], []
+    corner_passes = 0
     while True:
-        obj = [detections[i].object_points for i in used]
-        img = [detections[i].image_points for i in used]
+        obj = [detections[i].object_points[keep[i]] for i in used]
+        img = [detections[i].image_points[keep[i]] for i in used]
         K, D, rv, tv, sdi = _solve(obj, img, (width, height), model)
         cam = Camera(K, D, width, height, model=model)
         res, per_view, rms, cov, sig = evaluate(cam, obj, img, rv, tv)
         med = float(np.median(per_view))
         thr = max(factor * med, med + margin)
         w = int(np.argmax(per_view))
-        rounds.append({"n_views": len(used), "rms": rms, "median_view_rms": med, "threshold": thr,
+        rounds.append({"n_views": len(used), "n_corners": int(sum(len(o) for o in obj)), "rms": rms,
+                       "median_view_rms": med, "threshold": thr,
                        "worst_view": detections[used[w]].path, "worst_view_rms": float(per_view[w])})
         if reject and per_view[w] > thr and len(used) - 1 >= need:
             rejected.append({"index": used[w], "path": detections[used[w]].path, "rms": float(per_view[w]),
@@ -177,6 +195,28 @@ def calibrate_views(detections: list, model: str = "plumb_bob", reject: bool = T
                                        f"{med:.3f}, median + {margin:g}) = {thr:.3f} px"})
             del used[w]
             continue
+        if reject and corner_passes < 3:
+            norms = [np.linalg.norm(r, axis=1) for r in res]
+            cthr = max(corner_factor * float(np.median(np.concatenate(norms))), corner_margin)
+            changed = False
+            for k in range(len(used) - 1, -1, -1):
+                i = used[k]
+                bad = norms[k] > cthr
+                if not np.any(bad):
+                    continue
+                changed = True
+                idx = np.nonzero(keep[i])[0]
+                keep[i][idx[bad]] = False
+                if keep[i].sum() < MIN_CORNERS and len(used) - 1 >= need:
+                    rejected.append({"index": i, "path": detections[i].path, "rms": float(per_view[k]),
+                                     "threshold": cthr, "median": med,
+                                     "reason": f"fewer than {MIN_CORNERS} corners left after dropping corners "
+                                               f"with residual > {cthr:.3f} px"})
+                    del used[k]
+            corner_passes += 1
+            if changed:
+                rounds[-1]["corner_threshold"] = cthr
+                continue
         break
     names = PARAM_NAMES[model]
     std = {n: float(np.sqrt(cov[k, k])) if np.isfinite(cov[k, k]) and cov[k, k] >= 0 else float("nan")
@@ -184,7 +224,10 @@ def calibrate_views(detections: list, model: str = "plumb_bob", reject: bool = T
     std_cv = None if sdi is None else {n: float(v) for n, v in zip(names, sdi)}
     if not np.all(np.isfinite(theta_of(cam))):
         raise UserError("calibration diverged (non-finite parameters); check the views and the --board spec")
-    return CalibResult(cam, model, rms, used, per_view, rv, tv, res, cov, std, std_cv, sig, rejected, rounds)
+    out = CalibResult(cam, model, rms, used, per_view, rv, tv, res, cov, std, std_cv, sig, rejected, rounds)
+    out.points = img
+    out.dropped_corners = {i: int((~keep[i]).sum()) for i in used if (~keep[i]).any()}
+    return out
 
 
 # ---------------------------------------------------------------- uncertainty

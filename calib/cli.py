@@ -33,7 +33,10 @@ def add_parser(sub) -> None:
     p.add_argument("--no-reject", action="store_true", help="keep every detected view (no outlier rejection)")
     p.add_argument("--reject-factor", type=float, default=3.0,
                    help="drop the worst view while its RMS > max(F x median, median + MARGIN)")
-    p.add_argument("--reject-margin", type=float, default=0.5, help="MARGIN of the rule above (px)")
+    p.add_argument("--reject-margin", type=float, default=0.2, help="MARGIN of the rule above (px)")
+    p.add_argument("--corner-factor", type=float, default=5.0,
+                   help="then drop single corners with residual > max(F x median corner residual, CMARGIN)")
+    p.add_argument("--corner-margin", type=float, default=0.25, metavar="CMARGIN", help="(px)")
     p.add_argument("--min-views", type=int, default=None, help="fewest usable views accepted (default per model)")
     p.add_argument("--skip-unreadable", action="store_true",
                    help="list and skip images that cannot be read instead of stopping")
@@ -145,12 +148,15 @@ def run_calibrate(args) -> int:
         raise UserError(f"board not found in any of the {len(dets)} images; check --board ({board.describe()}; "
                         f"chessboard sizes count inner corners, ChArUco sizes count squares)")
     res = calibrate_views(dets, args.model, reject=not args.no_reject, factor=args.reject_factor,
-                          margin=args.reject_margin, min_views=args.min_views)
+                          margin=args.reject_margin, min_views=args.min_views,
+                          corner_factor=args.corner_factor, corner_margin=args.corner_margin)
     for r in res.rejected:
         print(f"rejected {r['path']}: {r['reason']}", file=sys.stderr)
     rule = (f"drop the worst view while its RMS > max({args.reject_factor:g} x median view RMS, median + "
             f"{args.reject_margin:g} px), one at a time, recalibrating after each, keeping at least the model's "
-            f"minimum views" if not args.no_reject else "none (--no-reject)")
+            f"minimum views; then drop single corners with residual > max({args.corner_factor:g} x median corner "
+            f"residual, {args.corner_margin:g} px) and calibrate again (at most 3 passes)"
+            if not args.no_reject else "none (--no-reject)")
     settings = {"images": files, "board": board.spec, "legacy": board.legacy, "model": args.model,
                 "sb": bool(args.sb), "rejection_rule": rule, "out": out, "ros_out": ros_out}
     rep = None

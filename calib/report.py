@@ -39,7 +39,7 @@ def build_report(result: CalibResult, detections: list, board, settings: dict) -
     cam = result.camera
     names = PARAM_NAMES[result.model]
     th = theta_of(cam)
-    pts = np.concatenate([detections[i].image_points for i in result.views])
+    pts = np.concatenate(result.points)
     H, frac = coverage(pts, cam.width, cam.height)
     us, vs, sig = uncertainty_map(cam, result.cov)
     res = np.concatenate(result.residuals)
@@ -51,6 +51,7 @@ def build_report(result: CalibResult, detections: list, board, settings: dict) -
              "corners": d.n, "subpix_half_window_px": d.window}
         if i in used:
             e["rms_px"] = float(result.per_view_rms[used[i]])
+            e["corners_dropped"] = result.dropped_corners.get(i, 0)
             e["rvec"] = [float(v) for v in result.rvecs[used[i]]]
             e["tvec_m"] = [float(v) for v in result.tvecs[used[i]]]
         elif i in rej:
@@ -143,7 +144,7 @@ def _plots(outdir: str, result: CalibResult, detections, rep: dict, extra):
     a1.set_xlabel("du (px)")
     a1.set_ylabel("dv (px)")
     a1.set_title(f"residuals (detected - model), RMS {result.rms:.3f} px")
-    scale = 0.05 * cam.width / max(1e-9, float(np.sqrt(np.mean(np.sum(res ** 2, 1)))))
+    scale = 0.015 * cam.width / max(1e-9, float(np.sqrt(np.mean(np.sum(res ** 2, 1)))))
     a2.quiver(pts[:, 0], pts[:, 1], res[:, 0] * scale, -res[:, 1] * scale, angles="xy", scale_units="xy",
               scale=1, width=0.002)
     a2.set_xlim(-0.5, cam.width - 0.5)
@@ -186,7 +187,8 @@ def _markdown(rep: dict) -> str:
     L += ["", "| view | status | corners | RMS (px) | note |", "|---|---|---|---|---|"]
     for v in rep["views"]:
         rms = f"{v['rms_px']:.4f}" if "rms_px" in v else ""
-        L.append(f"| {os.path.basename(v['file'])} | {v['status']} | {v['corners']} | {rms} | {v.get('reason', '')} |")
+        note = v.get("reason", "") or (f"{v['corners_dropped']} corners dropped" if v.get("corners_dropped") else "")
+        L.append(f"| {os.path.basename(v['file'])} | {v['status']} | {v['corners']} | {rms} | {note} |")
     L += ["", "![per-view RMS](per_view_rms.png)", "", "![coverage](coverage.png)", "",
           "![residuals](residuals.png)", "", "![uncertainty](uncertainty.png)", ""]
     return "\n".join(L)

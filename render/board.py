@@ -82,7 +82,10 @@ def view_pose(board, camera: Camera, rng: np.random.Generator, cell: tuple[float
     The board centre aims at a random point of the image cell ``cell``
     (fractions of width/height), tilted by 20-50 degrees about a random axis in
     the image plane and rolled by up to +-40 degrees, at the distance that
-    makes its diagonal ``size_range`` of the image diagonal.
+    makes its diagonal ``size_range`` of the image diagonal.  A board aimed
+    off-centre is then slid (at constant depth) as far towards the image
+    border of its cell as it fits, so that views cover the edges and corners
+    of the image where the distortion is strongest.
     """
     W, H = board.extent
     centre = np.array([W / 2, H / 2, 0.0])
@@ -92,7 +95,27 @@ def view_pose(board, camera: Camera, rng: np.random.Generator, cell: tuple[float
                            for i in range(4)])
     diag_m = float(np.hypot(paper[2, 0] - paper[0, 0], paper[2, 1] - paper[0, 1]))
     img_diag = float(np.hypot(camera.width, camera.height))
+
+    def fits(R, t):
+        Xc = edge @ R.T + t
+        if np.any(Xc[:, 2] < 0.05):
+            return False
+        uv = camera.project(Xc)
+        if not np.all(np.isfinite(uv)):
+            return False
+        if (uv[:, 0].min() < 3 or uv[:, 1].min() < 3 or uv[:, 0].max() > camera.width - 4
+                or uv[:, 1].max() > camera.height - 4):
+            return False
+        # the projection must stay where the distortion model is one-to-one: round trip
+        back = camera.project(camera.bearings(uv))
+        if np.max(np.abs(back - uv)) > 1e-6:
+            return False
+        # facing the camera, not grazing
+        view_dir = R @ centre + t
+        return np.dot(R[:, 2], view_dir) / np.linalg.norm(view_dir) >= np.cos(np.deg2rad(70))
+
     cw, ch = cell
+    push = np.array([(cw[0] + cw[1]) / 2 - 0.5, (ch[0] + ch[1]) / 2 - 0.5])
     shrink = 1.0
     for attempt in range(max_tries):
         if attempt and attempt % 60 == 0:
@@ -108,24 +131,17 @@ def view_pose(board, camera: Camera, rng: np.random.Generator, cell: tuple[float
         dist = camera.fx * diag_m / (frac * img_diag)
         b = camera.bearings(target)
         t = dist * b / b[2] - R @ centre
-        Xc = edge @ R.T + t
-        if np.any(Xc[:, 2] < 0.05):
+        if not fits(R, t):
             continue
-        uv = camera.project(Xc)
-        if not np.all(np.isfinite(uv)):
-            continue
-        if (uv[:, 0].min() < 3 or uv[:, 1].min() < 3 or uv[:, 0].max() > camera.width - 4
-                or uv[:, 1].max() > camera.height - 4):
-            continue
-        # the projection must stay where the distortion model is one-to-one: round trip
-        back = camera.project(camera.bearings(uv))
-        if np.max(np.abs(back - uv)) > 1e-6:
-            continue
-        # facing the camera, not grazing
-        n_cam = R[:, 2]
-        view_dir = (R @ centre + t)
-        if np.dot(n_cam, view_dir) / np.linalg.norm(view_dir) < np.cos(np.deg2rad(70)):
-            continue
+        if np.hypot(*push) > 1e-9:
+            # slide towards the cell's border by up to the whole image, bisecting on "still fits"
+            step = np.array([push[0], push[1], 0.0]) / np.hypot(*push) * t[2]
+            lo, hi = 0.0, 1.0
+            reach = rng.uniform(0.2, 0.7)  # part of the way: not always flush with the border
+            for _ in range(14):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if fits(R, t + mid * step) else (lo, mid)
+            t = t + reach * lo * step
         return R, t
     raise UserError(f"could not place the board ({board.describe()}) wholly inside the "
                     f"{camera.width}x{camera.height} image; use a smaller board or another camera")
