@@ -52,7 +52,7 @@ class TrackConfig:
     track_gate_px: float = 3.0  # association gate around a predicted emitter
     reject_px: float = 1.0  # a trusted pose reprojects every labelled emitter within this
     max_coast: int = 2  # frames without a pose the prediction is trusted for
-    basin_ratio: float = 2.0  # keep the predicted pose's basin unless its fit costs more than this x the best
+    basin_ratio: float = 1.0  # take the predicted pose's basin when its fit costs <= this x the other's
     basin_min_deg: float = 3.0  # ... checked only when the pose is this far from the prediction
 
 
@@ -199,8 +199,9 @@ class Tracker:
 
     def _prefer_prior_basin(self, b, m, R, t, prior):
         """Few, nearly coplanar emitters seen small have two poses that fit about equally (the planar
-        flip).  Refine from the predicted pose too and keep that basin unless its fit is clearly worse
-        (cost more than ``basin_ratio`` times the other): the motion model breaks the tie."""
+        flip), and the P3P candidate chosen by one extra emitter may sit in either.  When the pose is
+        more than ``basin_min_deg`` from the prediction, refine from the prediction too and keep the
+        better fit (``basin_ratio`` 1: the lower reprojection cost of the two local minima)."""
         from .solve import _gauss_newton_np, _gn_cost
 
         Rp = np.asarray(prior[0], float)
@@ -326,6 +327,8 @@ def add_parser(subparsers) -> None:
                    help="geometric search uses the N brightest blobs (bounds the search: N(N-1)(N-2) triples) [10]")
     p.add_argument("--threshold-sigma", type=float, default=6.0, metavar="K",
                    help="detection threshold: background + K x noise [6]")
+    p.add_argument("--no-tracking", action="store_true",
+                   help="search the full frame every frame (no prediction): the lost-track path, for testing")
     p.add_argument("--no-ap3p", action="store_true", help="skip the OpenCV AP3P comparison")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(func=run_track)
@@ -387,6 +390,8 @@ def run_track(args) -> int:
                 _finish_row(writers, rows, row, bar)
                 continue
             checked_size = True
+            if args.no_tracking:
+                tracker.reset()
             r = tracker.process(fr.image, k)
             m = r.blob_of >= 0
             ids = [tgt.ids[e] for e in np.flatnonzero(m)]
