@@ -52,6 +52,7 @@ class TrackConfig:
     track_gate_px: float = 3.0  # association gate around a predicted emitter
     reject_px: float = 1.0  # a trusted pose reprojects every labelled emitter within this
     max_coast: int = 2  # frames without a pose the prediction is trusted for
+    clock: str = "wall"  # stage times: "wall" (perf_counter) or "cpu" (process_time, immune to other load)
     basin_ratio: float = 1.0  # take the predicted pose's basin when its fit costs <= this x the other's
     basin_min_deg: float = 3.0  # ... checked only when the pose is this far from the prediction
 
@@ -103,6 +104,7 @@ class Tracker:
         self.history: list[tuple[int, np.ndarray, np.ndarray]] = []
         self.ambiguous = False
         self._has_codes = any(e.colour is not None or e.blink is not None for e in target.emitters)
+        self._clock = time.process_time if self.cfg.clock == "cpu" else time.perf_counter
 
     # ------------------------------------------------------------ prediction
     def predict(self, k: int):
@@ -132,29 +134,29 @@ class Tracker:
         res = None
         t_det = t_lab = t_sol = 0.0
         if pred is not None:
-            t0 = time.perf_counter()
+            t0 = self._clock()
             Rp, tp = pred
             Xc = self.target.positions @ Rp.T + tp
             uvp = self.camera.project(Xc)
             vis = expected_visible(self.target, Rp, tp, self.camera, k, cfg.label.cone_margin_deg)
             wins = windows_around(uvp[vis], cfg.window_px, image.shape)
             blobs = detect(image, windows=wins, config=cfg.detect) if len(wins) else Blobs.empty()
-            t1 = time.perf_counter()
+            t1 = self._clock()
             comp = code_compatibility(self.target, blobs.colour, len(blobs), k, cfg.label.colour_tol)
             blob_of = associate(self.target, self.camera, blobs.uv, Rp, tp, cfg.track_gate_px, comp, k)
-            t2 = time.perf_counter()
+            t2 = self._clock()
             t_det, t_lab = t1 - t0, t2 - t1
             if (blob_of >= 0).sum() >= cfg.label.min_inliers:
                 bear = self.camera.bearings(blobs.uv)
                 res = self._solve(blobs, bear, blob_of, "track", comp, pred)
                 res.detect_us, res.label_us = t_det * 1e6, t_lab * 1e6
-                res.solve_us = (time.perf_counter() - t2) * 1e6
+                res.solve_us = (self._clock() - t2) * 1e6
                 if not res.ok:
                     res = None
         if res is None:
-            t0 = time.perf_counter()
+            t0 = self._clock()
             blobs = detect(image, config=cfg.detect)
-            t1 = time.perf_counter()
+            t1 = self._clock()
             res = self._search(blobs, k, pred)
             res.detect_us = (t_det + t1 - t0) * 1e6
             res.label_us += t_lab * 1e6
@@ -169,9 +171,9 @@ class Tracker:
     def _search(self, blobs: Blobs, k: int, prior) -> FrameResult:
         cfg = self.cfg
         N = len(self.target)
-        t0 = time.perf_counter()
+        t0 = self._clock()
         if len(blobs) < cfg.label.min_inliers:
-            return FrameResult("no_blobs", blobs, np.full(N, -1), label_us=(time.perf_counter() - t0) * 1e6)
+            return FrameResult("no_blobs", blobs, np.full(N, -1), label_us=(self._clock() - t0) * 1e6)
         bear = self.camera.bearings(blobs.uv)
         comp = code_compatibility(self.target, blobs.colour, len(blobs), k, cfg.label.colour_tol)
         method = "search"
@@ -182,14 +184,14 @@ class Tracker:
             method = "codes"
         else:
             lab = search(self.target, self.camera, blobs.uv, bear, cfg.label, comp, k, prior)
-        t1 = time.perf_counter()
+        t1 = self._clock()
         if (lab.blob_of >= 0).sum() < cfg.label.min_inliers:
             return FrameResult("no_labels", blobs, lab.blob_of, hypotheses=lab.hypotheses,
                                label_us=(t1 - t0) * 1e6)
         res = self._solve(blobs, bear, lab.blob_of, method, comp, prior)
         res.hypotheses = lab.hypotheses
         res.label_us = (t1 - t0) * 1e6
-        res.solve_us = (time.perf_counter() - t1) * 1e6
+        res.solve_us = (self._clock() - t1) * 1e6
         if res.ok:
             if method == "search":
                 self.ambiguous = bool(lab.ambiguous)
@@ -330,6 +332,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--no-tracking", action="store_true",
                    help="search the full frame every frame (no prediction): the lost-track path, for testing")
     p.add_argument("--no-ap3p", action="store_true", help="skip the OpenCV AP3P comparison")
+    p.add_argument("--clock", choices=["wall", "cpu"], default="wall",
+                   help="stage times in frames.csv and the frames/s figures: wall clock, or this process's "
+                        "CPU time (fair on a loaded machine) [wall]")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(func=run_track)
 
@@ -344,7 +349,7 @@ def run_track(args) -> int:
                                    os.path.dirname(os.path.abspath(seq.paths[0])), "track")
     cfg = TrackConfig(detect=DetectConfig(k_sigma=args.threshold_sigma),
                       label=LabelConfig(gate_px=args.gate, max_search_blobs=args.max_search_blobs),
-                      gauss_newton=args.gauss_newton, window_px=args.window)
+                      gauss_newton=args.gauss_newton, window_px=args.window, clock=args.clock)
     tracker = Tracker(cam, tgt, cfg)
     truth = read_emitters_csv(seq.emitters_csv) if seq.emitters_csv else None
     try:
@@ -403,11 +408,11 @@ def run_track(args) -> int:
             pose = (r.R, r.t) if r.ok else None
             ap = None
             if r.ok and not args.no_ap3p:
-                t0 = time.perf_counter()
+                t0 = tracker._clock()
                 e_idx = np.flatnonzero(m)
                 xy = cam.undistort_normalized(r.blobs.uv[r.blob_of[e_idx]])
                 ap = ap3p_pose(tgt, xy, e_idx)
-                row["ap3p_us"] = (time.perf_counter() - t0) * 1e6
+                row["ap3p_us"] = (tracker._clock() - t0) * 1e6
                 row["ap3p_status"] = "ok" if ap is not None else "failed"
             if seq.gt_R is not None and k < len(seq.gt_R):
                 Rg, tg = seq.gt_R[k], seq.gt_t[k]
