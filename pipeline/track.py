@@ -250,7 +250,10 @@ class Tracker:
             if err[worst] > cfg.reject_px:
                 blob_of[worst] = -1
                 continue
-            # more emitters explained at the solved pose?
+            # more emitters explained at the solved pose? (only if some blob is still unlabelled)
+            if n_lab >= len(blobs) or attempt >= 2:
+                return FrameResult("ok", blobs, blob_of, R, t, method, tuple(int(v) for v in np.ravel(pr.triple)),
+                                   int(pr.n_candidates), float(np.sqrt(np.nanmean(err[m] ** 2))))
             more = associate(self.target, self.camera, blobs.uv, R, t, min(cfg.track_gate_px, cfg.reject_px),
                              comp)
             if attempt < 2 and (more >= 0).sum() > n_lab and np.all((more[m] == blob_of[m])):
@@ -343,6 +346,9 @@ def run_track(args) -> int:
     from .errors import UserError
     from .sequence import Writers, make_plots, open_source, read_emitters_csv, write_report
 
+    import cv2
+
+    cv2.setNumThreads(1)  # one core, as on a flight computer: OpenCV's threads only add overhead on small windows
     seq = open_source(args.source, camera=args.camera, target=args.target, fps=args.fps)
     cam, tgt = seq.camera, seq.target
     out = args.out or os.path.join(seq.root if (seq.root and seq.kind == "folder") else
