@@ -138,18 +138,38 @@ class Camera:
     def undistort_normalized(self, uv: np.ndarray) -> np.ndarray:
         """Distorted pixels ``(..., 2)`` -> ideal normalised coordinates ``(..., 2)``.
 
-        OpenCV's iteration gives the start; Newton steps on our own forward model
-        then make ``project`` and ``bearings`` exact inverses (to ~1e-12 px) even
-        in the corners of strongly distorted lenses, where OpenCV's fixed-point
-        iteration stops short.
+        The C core inverts the rational/plumb_bob model by Newton's method with
+        the analytic Jacobian, so ``project`` and ``bearings`` are exact inverses
+        (~1e-12 px) even in the corners of strongly distorted lenses, where
+        OpenCV's fixed-point iteration stops short.  Fisheye lenses, and points
+        where Newton does not converge, take OpenCV's estimate polished by
+        numerical Newton steps.
         """
-        import cv2
+        from . import _core
 
         uv = np.asarray(uv, dtype=float)
         shape = uv.shape
-        pts = np.ascontiguousarray(uv.reshape(-1, 1, 2))
-        if pts.shape[0] == 0:
+        flat = uv.reshape(-1, 2)
+        if flat.shape[0] == 0:
             return np.zeros(shape)
+        if self.model == "fisheye":
+            return self._undistort_polished(flat).reshape(shape)
+        y = (flat[:, 1] - self.cy) / self.fy
+        x = (flat[:, 0] - self.cx - self.K[0, 1] * y) / self.fx
+        k8 = np.zeros(8)
+        k8[: self.dist.size] = self.dist
+        xy, ok = _core.undistort(k8, np.stack([x, y], axis=-1))
+        if not ok.all():
+            bad = ~ok & np.isfinite(flat).all(axis=1)
+            if bad.any():
+                xy[bad] = self._undistort_polished(flat[bad])
+        return xy.reshape(shape)
+
+    def _undistort_polished(self, flat: np.ndarray) -> np.ndarray:
+        """OpenCV's undistortion ``(n, 2)`` pixels -> normalised, then Newton steps on our forward model."""
+        import cv2
+
+        pts = np.ascontiguousarray(flat.reshape(-1, 1, 2))
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
         if self.model == "fisheye":
             xy = cv2.fisheye.undistortPoints(pts, self.K, self.dist, criteria=crit).reshape(-1, 2)
@@ -168,7 +188,7 @@ class Camera:
                 dy = (-jx[:, 1] * r[:, 0] + jx[:, 0] * r[:, 1]) / det
             step = np.stack([dx, dy], axis=-1)
             xy = np.where(np.isfinite(step), xy - step, xy)
-        return xy.reshape(shape)
+        return xy
 
     def bearings(self, uv: np.ndarray) -> np.ndarray:
         """Distorted pixels ``(..., 2)`` -> unit bearing vectors ``(..., 3)`` in the camera frame."""

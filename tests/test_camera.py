@@ -127,3 +127,28 @@ def test_bad_camera_files_are_clear_errors(tmp_path, text, msg):
 def test_unknown_preset_and_missing_file():
     with pytest.raises(UserError, match="neither a preset"):
         load_camera("/nonexistent/camera.yaml")
+
+
+@pytest.mark.parametrize("name", ["mv1280", "lowcost640"])
+def test_c_undistortion_agrees_with_opencv_polished_over_the_whole_image(name):
+    cam = preset_camera(name)
+    u, v = np.meshgrid(np.linspace(0, cam.width - 1, 33), np.linspace(0, cam.height - 1, 27))
+    uv = np.stack([u.ravel(), v.ravel()], axis=-1)
+    xy = cam.undistort_normalized(uv)
+    np.testing.assert_allclose(xy, cam._undistort_polished(uv), atol=1e-10)
+    back = cam.project(np.c_[xy, np.ones(len(xy))])
+    np.testing.assert_allclose(back, uv, atol=1e-9)
+
+
+def test_camera_core_builds_standalone(tmp_path):
+    import os
+    import shutil
+    import subprocess
+
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        pytest.skip("no C compiler")
+    src = os.path.join(os.path.dirname(__file__), "..", "pipeline", "core", "camera.c")
+    r = subprocess.run([cc, "-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-O2", "-c", src,
+                        "-o", str(tmp_path / "camera.o")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
