@@ -824,6 +824,65 @@ fail:
 
 /* ===== end section: bench ===== */
 
+/* ===== section: camera ===== */
+/*
+ * Camera (pipeline/camera.py): undistort(k (8,), xy (N, 2)) -> (xy (N, 2), ok (N,) bool).
+ * Newton inverse of OpenCV's rational model, one call for all of a frame's
+ * points: the per-point NumPy version cost more than the whole pose stage.
+ */
+#include "camera.h"
+
+PyDoc_STRVAR(core_undistort_doc,
+"undistort(k, xy) -> (xy, ok)\n\n"
+"k (8,) float64 = (k1, k2, p1, p2, k3, k4, k5, k6); xy (N, 2) distorted normalised\n"
+"coordinates.  Returns the ideal coordinates (NaN where ok is False).");
+
+static PyObject *core_undistort(PyObject *self, PyObject *args)
+{
+    PyObject *ko, *xo;
+    PyArrayObject *ka = NULL, *xa = NULL, *oa = NULL, *okarr = NULL;
+    npy_intp n, i, dims[2];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OO", &ko, &xo))
+        return NULL;
+    ka = (PyArrayObject *)PyArray_FROMANY(ko, NPY_DOUBLE, 1, 1, NPY_ARRAY_IN_ARRAY);
+    xa = (PyArrayObject *)PyArray_FROMANY(xo, NPY_DOUBLE, 2, 2, NPY_ARRAY_IN_ARRAY);
+    if (!ka || !xa)
+        goto fail;
+    if (PyArray_DIM(ka, 0) != 8 || PyArray_DIM(xa, 1) != 2) {
+        PyErr_SetString(PyExc_ValueError, "undistort: k must have 8 values and xy shape (N, 2)");
+        goto fail;
+    }
+    n = PyArray_DIM(xa, 0);
+    dims[0] = n;
+    dims[1] = 2;
+    oa = (PyArrayObject *)PyArray_SimpleNew(2, dims, NPY_DOUBLE);
+    okarr = (PyArrayObject *)PyArray_SimpleNew(1, dims, NPY_BOOL);
+    if (!oa || !okarr)
+        goto fail;
+    {
+        const double *k = (const double *)PyArray_DATA(ka);
+        const double *in = (const double *)PyArray_DATA(xa);
+        double *out = (double *)PyArray_DATA(oa);
+        npy_bool *ok = (npy_bool *)PyArray_DATA(okarr);
+        Py_BEGIN_ALLOW_THREADS
+        for (i = 0; i < n; ++i)
+            ok[i] = (npy_bool)op_undistort(k, in[2 * i], in[2 * i + 1], &out[2 * i], &out[2 * i + 1]);
+        Py_END_ALLOW_THREADS
+    }
+    Py_DECREF(ka);
+    Py_DECREF(xa);
+    return Py_BuildValue("NN", oa, okarr);
+fail:
+    Py_XDECREF(ka);
+    Py_XDECREF(xa);
+    Py_XDECREF(oa);
+    Py_XDECREF(okarr);
+    return NULL;
+}
+
+/* ===== end section: camera ===== */
+
 static PyMethodDef core_methods[] = {
     /* ----- methods: P3P ----- */
     {"p3p_batch", core_p3p_batch, METH_VARARGS, core_p3p_batch_doc},
@@ -845,6 +904,8 @@ static PyMethodDef core_methods[] = {
 #ifdef OP_BENCH_HAVE_POSE
     {"bench_pose", bench_pose, METH_VARARGS, bench_pose_doc},
 #endif
+    /* ----- methods: camera ----- */
+    {"undistort", core_undistort, METH_VARARGS, core_undistort_doc},
     {NULL, NULL, 0, NULL}
 };
 
