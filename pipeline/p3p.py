@@ -243,62 +243,54 @@ def _cardano_root(x, Pt):
     return np.where(pos, v, np.where(x == 0.0, 0.0, x))
 
 
-def _cubic_largest_root(B, C, D):
-    """Largest real root of ``m^3 + B m^2 + C m + D`` (closed form + CUBIC_NEWTON Newton steps)."""
-    third, ninth = 1.0 / 3.0, 1.0 / 9.0
-    Bt = B * third
-    P = C - B * Bt
-    Q = (2.0 * ninth * B * Bt - C * third) * B + D
-    Pt = P * third
+def _quartic_roots(a4, a3, a2, a1, a0):
+    """Real parts of the 4 roots of the quartic (Ferrari via the resolvent cubic), polished.
+
+    Returns ``roots (N,4)`` and ``real (N,4)`` (False for a complex pair).  The
+    depressed quartic ``y^4 + p y^2 + q y + r`` (``x = y - A/4``) is
+    ``(y^2 + p/2 + m)^2 - (s y - q/(2s))^2`` with ``s^2 = 2m``, ``m`` the largest
+    root of the resolvent ``m^3 + p m^2 + (p^2/4 - r) m - q^2/8``; that cubic is
+    depressed (``m = z - p/3``: ``z^3 + P z + Q``) straight from ``p, q, r`` and
+    solved by Cardano (trigonometric form for three real roots), then
+    CUBIC_NEWTON Newton steps.
+    """
+    inv = 1.0 / a4
+    A, B, C, D = a3 * inv, a2 * inv, a1 * inv, a0 * inv
+    A2 = A * A
+    p = B - 0.375 * A2
+    q = (0.125 * A2 - 0.5 * B) * A + C
+    r = ((-0.01171875 * A2 + 0.0625 * B) * A - 0.25 * C) * A + D
+    third = 1.0 / 3.0
+    p2, q2 = p * p, q * q
+    Pt = -(p2 * (1.0 / 36.0) + r * third)  # P / 3
+    Q = p * (r * third - p2 * (1.0 / 108.0)) - 0.125 * q2
     disc = 0.25 * Q * Q + Pt * Pt * Pt
+    c1, c0 = 0.25 * p2 - r, -0.125 * q2  # the resolvent's coefficients
     # one real root (disc > 0): stable Cardano, A - P / (3A) with A = -sgn(Q) cbrt(...)
     z1 = -np.copysign(_cardano_root(0.5 * np.abs(Q) + np.sqrt(np.maximum(disc, 0.0)), Pt), Q)
     # three real roots (disc <= 0): trigonometric form, largest one
     rr = np.sqrt(np.maximum(-Pt, 0.0))
     cosarg = np.where(rr > 0.0, -0.5 * Q / np.where(rr > 0.0, rr * rr * rr, 1.0), 1.0)
     z3 = 2.0 * rr * np.cos(np.arccos(np.clip(cosarg, -1.0, 1.0)) * third)
-    m = np.where(disc > 0.0, z1, z3) - Bt
+    m = np.where(disc > 0.0, z1, z3) - p * third
     for _ in range(CUBIC_NEWTON):
-        fm = ((m + B) * m + C) * m + D
-        dm = (3.0 * m + 2.0 * B) * m + C
-        step = np.where(dm != 0.0, fm / np.where(dm != 0.0, dm, 1.0), 0.0)
-        m = m - step
-    return m
-
-
-def _quadratic_real_parts(beta, gamma):
-    """Roots of ``y^2 + beta y + gamma`` (real parts), and whether they are real."""
-    # no division: the roots are cosines, needed to an absolute (not relative) accuracy
-    disc = 0.25 * beta * beta - gamma
-    sq = np.sqrt(np.maximum(disc, 0.0))
-    real = disc >= 0.0
-    return -0.5 * beta - sq, -0.5 * beta + sq, real
-
-
-def _quartic_roots(a4, a3, a2, a1, a0):
-    """Real parts of the 4 roots of the quartic (Ferrari via the resolvent cubic), polished.
-
-    Returns ``roots (N,4)`` and ``real (N,4)`` (False for a complex pair).
-    """
-    inv = 1.0 / a4
-    A, B, C, D = a3 * inv, a2 * inv, a1 * inv, a0 * inv
-    # depressed quartic y^4 + p y^2 + q y + r, x = y - A/4
-    A2 = A * A
-    p = B - 0.375 * A2
-    q = (0.125 * A2 - 0.5 * B) * A + C
-    r = ((-0.01171875 * A2 + 0.0625 * B) * A - 0.25 * C) * A + D
-    # resolvent: y^4 + p y^2 + q y + r = (y^2 + p/2 + m)^2 - (s y - q/(2s))^2, s^2 = 2m
-    m = _cubic_largest_root(p, 0.25 * p * p - r, -0.125 * q * q)
+        fm = ((m + p) * m + c1) * m + c0
+        dm = (3.0 * m + 2.0 * p) * m + c1
+        m = m - np.where(dm != 0.0, fm / np.where(dm != 0.0, dm, 1.0), 0.0)
     m = np.maximum(m, 0.0)
     s = np.sqrt(2.0 * m)
     use_div = s > 0.0
     # q / (2 s) written q s / (4 m): the C core's division runs beside the square root
     h = np.where(use_div, q * s * (0.25 / np.where(use_div, m, 1.0)),
                  np.sqrt(np.maximum((m + 0.5 * p) ** 2 - r, 0.0)))
-    base = 0.5 * p + m
-    y1, y2, real12 = _quadratic_real_parts(-s, base + h)
-    y3, y4, real34 = _quadratic_real_parts(s, base - h)
-    roots = np.stack([y1, y2, y3, y4], axis=1) - 0.25 * A[:, None]
+    # y^2 -+ s y + p/2 + m +- h: discriminants s^2/4 - p/2 - m -+ h = -(m + p)/2 -+ h (s^2 = 2m),
+    # roots +-s/2 -+ sqrt(disc), shifted by -A/4
+    hm = -0.5 * (m + p)
+    d1, d2 = hm - h, hm + h
+    b1, b2 = 0.5 * s - 0.25 * A, -0.5 * s - 0.25 * A
+    sq1, sq2 = np.sqrt(np.maximum(d1, 0.0)), np.sqrt(np.maximum(d2, 0.0))
+    roots = np.stack([b1 - sq1, b1 + sq1, b2 - sq2, b2 + sq2], axis=1)
+    real12, real34 = d1 >= 0.0, d2 >= 0.0
     real = np.stack([real12, real12, real34, real34], axis=1)
     # guarded Newton on the monic quartic
     Ac, Bc, Cc, Dc = (c[:, None] for c in (A, B, C, D))

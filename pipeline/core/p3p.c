@@ -114,17 +114,33 @@ static double op_cardano_root(double x, double Pt)
     return (y * y * N * N - Pt * M * M) / (y * N * M);
 }
 
-/* Largest real root of m^3 + B m^2 + C m + D: closed form, then Newton. */
-static double op_cubic_largest_root(double B, double C, double D)
+static double op_quartic_eval(double A, double B, double C, double D, double x)
 {
-    const double third = 1.0 / 3.0, ninth = 1.0 / 9.0;
-    const double Bt = B * third;
-    const double P = C - B * Bt;
-    const double Q = (2.0 * ninth * B * Bt - C * third) * B + D;
-    const double Pt = P * third;
+    return (((x + A) * x + B) * x + C) * x + D;
+}
+
+/* Roots of the monic quartic x^4 + A x^3 + B x^2 + C x + D: the real ones
+ * (complex pairs are skipped), in the order of the NumPy reference, polished by
+ * OP_QUARTIC_NEWTON guarded Newton steps.  Returns how many were written to x[].
+ * Ferrari: the depressed quartic y^4 + p y^2 + q y + r (x = y - A/4) is
+ * (y^2 + p/2 + m)^2 - (s y - q/(2s))^2 with s^2 = 2m, m the largest root of
+ * the resolvent m^3 + p m^2 + (p^2/4 - r) m - q^2/8; that cubic is depressed
+ * (m = z - p/3: z^3 + P z + Q) straight from p, q, r, solved by Cardano
+ * (trigonometric form for three real roots), then OP_CUBIC_NEWTON Newton steps. */
+static int op_quartic_real_roots(double A, double B, double C, double D, double x[4])
+{
+    const double third = 1.0 / 3.0;
+    const double A2 = A * A;
+    const double p = B - 0.375 * A2;
+    const double q = (0.125 * A2 - 0.5 * B) * A + C;
+    const double r = ((-0.01171875 * A2 + 0.0625 * B) * A - 0.25 * C) * A + D;
+    const double p2 = p * p, q2 = q * q;
+    const double Pt = -(p2 * (1.0 / 36.0) + r * third); /* P / 3 */
+    const double Q = p * (r * third - p2 * (1.0 / 108.0)) - 0.125 * q2;
     const double disc = 0.25 * Q * Q + Pt * Pt * Pt;
-    double m;
-    int k;
+    const double c1 = 0.25 * p2 - r, c0 = -0.125 * q2; /* the resolvent's coefficients */
+    double m, s, h, hm, y[4];
+    int n = 0, k, i;
     if (disc > 0.0) { /* one real root: stable Cardano, A - P / (3A) */
         m = -copysign(op_cardano_root(0.5 * fabs(Q) + sqrt(disc), Pt), Q);
     } else { /* three real roots: the largest, trigonometric form */
@@ -134,47 +150,12 @@ static double op_cubic_largest_root(double B, double C, double D)
         if (ca < -1.0) ca = -1.0;
         m = 2.0 * rr * cos(acos(ca) * third);
     }
-    m -= Bt;
+    m -= p * third;
     for (k = 0; k < OP_CUBIC_NEWTON; k++) {
-        const double fm = ((m + B) * m + C) * m + D;
-        const double dm = (3.0 * m + 2.0 * B) * m + C;
+        const double fm = ((m + p) * m + c1) * m + c0;
+        const double dm = (3.0 * m + 2.0 * p) * m + c1;
         if (dm != 0.0) m -= fm / dm;
     }
-    return m;
-}
-
-/* Roots of y^2 + beta y + gamma; returns 1 if they are real.  No division:
- * the roots are cosines, needed to an absolute, not relative, accuracy. */
-static inline int op_quadratic(double beta, double gamma, double *r1, double *r2)
-{
-    const double disc = 0.25 * beta * beta - gamma;
-    if (disc >= 0.0) {
-        const double sq = sqrt(disc);
-        *r1 = -0.5 * beta - sq;
-        *r2 = -0.5 * beta + sq;
-        return 1;
-    }
-    *r1 = *r2 = -0.5 * beta;
-    return 0;
-}
-
-static double op_quartic_eval(double A, double B, double C, double D, double x)
-{
-    return (((x + A) * x + B) * x + C) * x + D;
-}
-
-/* Roots of the monic quartic x^4 + A x^3 + B x^2 + C x + D: the real ones
- * (complex pairs are skipped), in the order of the NumPy reference, polished by
- * OP_QUARTIC_NEWTON guarded Newton steps.  Returns how many were written to x[]. */
-static int op_quartic_real_roots(double A, double B, double C, double D, double x[4])
-{
-    const double A2 = A * A;
-    const double p = B - 0.375 * A2;
-    const double q = (0.125 * A2 - 0.5 * B) * A + C;
-    const double r = ((-0.01171875 * A2 + 0.0625 * B) * A - 0.25 * C) * A + D;
-    double m = op_cubic_largest_root(p, 0.25 * p * p - r, -0.125 * q * q);
-    double s, h, base, y[4];
-    int n = 0, k, i;
     if (!(m > 0.0)) m = 0.0; /* also maps NaN to 0: the roots then fail later checks */
     s = sqrt(2.0 * m);
     if (s > 0.0) {
@@ -183,11 +164,25 @@ static int op_quartic_real_roots(double A, double B, double C, double D, double 
         const double e = (m + 0.5 * p) * (m + 0.5 * p) - r;
         h = sqrt(e > 0.0 ? e : 0.0);
     }
-    base = 0.5 * p + m;
-    if (op_quadratic(-s, base + h, &y[n], &y[n + 1])) n += 2;
-    if (op_quadratic(s, base - h, &y[n], &y[n + 1])) n += 2;
+    /* y^2 -+ s y + p/2 + m +- h: discriminants s^2/4 - p/2 - m -+ h = -(m + p)/2 -+ h
+     * (s^2 = 2m), roots +-s/2 -+ sqrt(disc), then shifted by -A/4 */
+    hm = -0.5 * (m + p);
+    {
+        const double d1 = hm - h, d2 = hm + h;
+        const double b1 = 0.5 * s - 0.25 * A, b2 = -0.5 * s - 0.25 * A;
+        if (d1 >= 0.0) {
+            const double sq = sqrt(d1);
+            y[n++] = b1 - sq;
+            y[n++] = b1 + sq;
+        }
+        if (d2 >= 0.0) {
+            const double sq = sqrt(d2);
+            y[n++] = b2 - sq;
+            y[n++] = b2 + sq;
+        }
+    }
     for (i = 0; i < n; i++) {
-        double xi = y[i] - 0.25 * A;
+        double xi = y[i];
         for (k = 0; k < OP_QUARTIC_NEWTON; k++) {
             const double fx = op_quartic_eval(A, B, C, D, xi);
             const double dfx = ((4.0 * xi + 3.0 * A) * xi + 2.0 * B) * xi + C;
