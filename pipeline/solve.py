@@ -63,6 +63,7 @@ from . import _core
 from .olae import olae
 
 _F64 = np.dtype(np.float64)
+_BOOL = np.dtype(bool)
 
 #: constants of the C pose stage (OP_POSE_MAX_POINTS, _MAX_TRIPLES, _TRIPLE_TRIES, _GN_MAX_ITER, _OLAE_PASSES)
 MAX_POINTS = 16
@@ -147,11 +148,13 @@ def estimate_pose(bearings, target, visible=None, *, gauss_newton: bool = False,
         f = bearings
         if type(f) is not np.ndarray or f.dtype is not _F64:
             f = _as_bearings(f)
-        vis = None
-        if visible is not None:
+        vis = visible
+        # fast path: a bool array of exactly the batch shape goes to the binding as it is (used in place
+        # when C-contiguous); anything else is checked, broadcast and cast here
+        if vis is not None and not (type(vis) is np.ndarray and vis.dtype is _BOOL and vis.shape == f.shape[:-1]):
             if f.ndim < 2:
                 raise ValueError(f"bearings must have shape (..., {len(target.emitters)}, 3), got {f.shape}")
-            vis = _as_visible(visible, f.shape[:-1])
+            vis = _as_visible(vis, f.shape[:-1])
         try:
             return PoseResult(*_core.estimate_pose(blob, f, vis, 1 if gauss_newton else 0))
         except ValueError:  # the binding checks shapes; say it in the caller's terms
@@ -173,13 +176,16 @@ def _as_bearings(x) -> np.ndarray:
 
 def _as_visible(visible, shape) -> np.ndarray:
     v = np.asarray(visible)
-    if v.dtype != bool and not np.issubdtype(v.dtype, np.integer):
+    if v.dtype.kind not in "biu":
         raise TypeError(f"visible must be a bool array broadcastable to {shape}, got dtype {v.dtype}")
-    try:
-        v = np.broadcast_to(v, shape)
-    except ValueError:
-        raise ValueError(f"visible has shape {v.shape}, not broadcastable to {shape}") from None
-    return np.ascontiguousarray(v != 0, dtype=np.uint8)
+    if v.shape != shape:
+        try:
+            v = np.broadcast_to(v, shape)
+        except ValueError:
+            raise ValueError(f"visible has shape {v.shape}, not broadcastable to {shape}") from None
+    if v.dtype.kind != "b":
+        v = v != 0
+    return np.ascontiguousarray(v)
 
 
 # ------------------------------------------------------------------ NumPy reference

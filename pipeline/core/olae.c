@@ -29,23 +29,24 @@ static int spans_plane(const double S[9])
  * R = Cayley(g).  Returns |g|^2 (inf if the normal matrix is singular or anything non-finite). */
 static double crp_solve(const double S[9], const double rhs[3], double Rout[9])
 {
-    double M[9], g[3], trS, a00, a01, a02, a11, a12, a22, det, trM, gg, inv, gx, gy, gz;
-    int r;
+    double g[3], trS, m00, m01, m02, m11, m12, m22, a00, a01, a02, a11, a12, a22, det, trM, gg, inv, gx, gy, gz;
     trS = S[0] + S[4] + S[8];
-    /* H^T H = sum |s|^2 I - s s^T */
-    for (r = 0; r < 9; ++r) M[r] = -S[r];
-    M[0] += trS;
-    M[4] += trS;
-    M[8] += trS;
+    /* H^T H = sum |s|^2 I - s s^T (symmetric: the upper triangle m..) */
+    m00 = trS - S[0];
+    m11 = trS - S[4];
+    m22 = trS - S[8];
+    m01 = -S[1];
+    m02 = -S[2];
+    m12 = -S[5];
     /* closed-form inverse of the symmetric 3x3 normal matrix */
-    a00 = M[4] * M[8] - M[5] * M[5];
-    a01 = M[2] * M[5] - M[1] * M[8];
-    a02 = M[1] * M[5] - M[2] * M[4];
-    a11 = M[0] * M[8] - M[2] * M[2];
-    a12 = M[1] * M[2] - M[0] * M[5];
-    a22 = M[0] * M[4] - M[1] * M[1];
-    det = M[0] * a00 + M[1] * a01 + M[2] * a02;
-    trM = M[0] + M[4] + M[8];
+    a00 = m11 * m22 - m12 * m12;
+    a01 = m02 * m12 - m01 * m22;
+    a02 = m01 * m12 - m02 * m11;
+    a11 = m00 * m22 - m02 * m02;
+    a12 = m01 * m02 - m00 * m12;
+    a22 = m00 * m11 - m01 * m01;
+    det = m00 * a00 + m01 * a01 + m02 * a02;
+    trM = m00 + m11 + m22;
     if (!(det > OLAE_SINGULAR_TOL * trM * trM * trM) || !isfinite(det)) return INFINITY;
     inv = 1.0 / det;
     g[0] = (a00 * rhs[0] + a01 * rhs[1] + a02 * rhs[2]) * inv;

@@ -74,7 +74,7 @@ static void fail_out(int n, double R[9], double t[3], int triple[3], double *res
 }
 
 /* X = R p + t */
-static void xform(const double R[9], const double t[3], const double p[3], double X[3])
+static void xform(const double *restrict R, const double *restrict t, const double *restrict p, double *restrict X)
 {
     X[0] = R[0] * p[0] + R[1] * p[1] + R[2] * p[2] + t[0];
     X[1] = R[3] * p[0] + R[4] * p[1] + R[5] * p[2] + t[1];
@@ -103,15 +103,9 @@ static double angle_of(double s, double z)
 /* |(bj - bi) x (bk - bi)|^2: (twice) the bearing triangle's area, squared */
 static double tri_score(const double *bi, const double *bj, const double *bk)
 {
-    double u[3], v[3], c0, c1, c2;
-    int k;
-    for (k = 0; k < 3; ++k) {
-        u[k] = bj[k] - bi[k];
-        v[k] = bk[k] - bi[k];
-    }
-    c0 = u[1] * v[2] - u[2] * v[1];
-    c1 = u[2] * v[0] - u[0] * v[2];
-    c2 = u[0] * v[1] - u[1] * v[0];
+    const double u0 = bj[0] - bi[0], u1 = bj[1] - bi[1], u2 = bj[2] - bi[2];
+    const double v0 = bk[0] - bi[0], v1 = bk[1] - bi[1], v2 = bk[2] - bi[2];
+    const double c0 = u1 * v2 - u2 * v1, c1 = u2 * v0 - u0 * v2, c2 = u0 * v1 - u1 * v0;
     return c0 * c0 + c1 * c1 + c2 * c2;
 }
 
@@ -124,7 +118,7 @@ static int pick_candidate(const double *Pf, const int *oth, int no, const double
                           double t0[3])
 {
     double best = INFINITY;
-    int s, a, k, r, c, bs = -1;
+    int s, a, k, r, bs = -1;
     for (s = 0; s < ns; ++s) {
         const double *Rs = Rc + 9 * s, *ts = tc + 3 * s;
         double X[3], sc = 0.0, chk = 0.0;
@@ -144,11 +138,16 @@ static int pick_candidate(const double *Pf, const int *oth, int no, const double
     if (bs < 0) return 0;
     if (R_bc) {
         const double *Rs = Rc + 9 * bs, *ts = tc + 3 * bs;
-        for (r = 0; r < 3; ++r)
-            for (c = 0; c < 3; ++c)
-                R0[3 * r + c] = Rs[3 * r] * R_bc[3 * c] + Rs[3 * r + 1] * R_bc[3 * c + 1] + Rs[3 * r + 2] * R_bc[3 * c + 2];
-        for (r = 0; r < 3; ++r)
-            t0[r] = ts[r] - (R0[3 * r] * t_bc[0] + R0[3 * r + 1] * t_bc[1] + R0[3 * r + 2] * t_bc[2]);
+        for (r = 0; r < 3; ++r) {
+            const double s0 = Rs[3 * r], s1 = Rs[3 * r + 1], s2 = Rs[3 * r + 2];
+            const double x0 = s0 * R_bc[0] + s1 * R_bc[1] + s2 * R_bc[2];
+            const double x1 = s0 * R_bc[3] + s1 * R_bc[4] + s2 * R_bc[5];
+            const double x2 = s0 * R_bc[6] + s1 * R_bc[7] + s2 * R_bc[8];
+            R0[3 * r] = x0;
+            R0[3 * r + 1] = x1;
+            R0[3 * r + 2] = x2;
+            t0[r] = ts[r] - (x0 * t_bc[0] + x1 * t_bc[1] + x2 * t_bc[2]);
+        }
     } else {
         for (k = 0; k < 9; ++k) R0[k] = Rc[9 * bs + k];
         for (k = 0; k < 3; ++k) t0[k] = tc[3 * bs + k];
@@ -176,6 +175,18 @@ static void orthonormalize(double R[9])
     R[6] = R[1] * R[5] - R[2] * R[4];
     R[7] = R[2] * R[3] - R[0] * R[5];
     R[8] = R[0] * R[4] - R[1] * R[3];
+}
+
+/* C = A B (3x3, row-major) */
+static void mat3_mul(const double *restrict A, const double *restrict B, double *restrict C)
+{
+    int r;
+    for (r = 0; r < 3; ++r) {
+        const double a0 = A[3 * r], a1 = A[3 * r + 1], a2 = A[3 * r + 2];
+        C[3 * r] = a0 * B[0] + a1 * B[3] + a2 * B[6];
+        C[3 * r + 1] = a0 * B[1] + a1 * B[4] + a2 * B[7];
+        C[3 * r + 2] = a0 * B[2] + a1 * B[5] + a2 * B[8];
+    }
 }
 
 /* Translation refit for a fixed R: t minimising sum |(I - b b^T)(R P_i + t)|^2 over the seen emitters (the
@@ -250,16 +261,17 @@ static void refit_setup(const double *bs, int ns, refit_frame *F)
     F->ok = 1;
 }
 
-/* t for rotation R: y = -sum (I - b b^T) R P_i in frame E, t = E^T A^-1 y; t unchanged if singular / not finite */
-static void refit_apply(const refit_frame *F, const double *Ps, int ns, const double R[9], double t[3])
+/* t for rotation R: y = -sum (I - b b^T) R P_i in frame E, t = E^T A^-1 y.
+ * Returns 1, or 0 with t unchanged if the normal matrix is singular or the result not finite. */
+static int refit_apply(const refit_frame *restrict F, const double *restrict Ps, int ns, const double *restrict R,
+                        double *restrict t)
 {
     double RE[9], y0 = 0.0, y1 = 0.0, y2 = 0.0, tp[3], tn[3];
     const double *E = F->E, *a = F->adj;
-    int i, r, c;
-    if (!F->ok) return;
+    int i, r;
+    if (!F->ok) return 0;
     /* rows of E R: Y1 = e1 . (R P) = (E R)_0 . P, ... */
-    for (r = 0; r < 3; ++r)
-        for (c = 0; c < 3; ++c) RE[3 * r + c] = E[3 * r] * R[c] + E[3 * r + 1] * R[3 + c] + E[3 * r + 2] * R[6 + c];
+    mat3_mul(E, R, RE);
     for (i = 0; i < ns; ++i) {
         const double *P = Ps + 3 * i;
         const double x = F->x[i], yy = F->y[i], z = F->z[i];
@@ -275,11 +287,11 @@ static void refit_apply(const refit_frame *F, const double *Ps, int ns, const do
     tp[1] = (a[1] * y0 + a[3] * y1 + a[4] * y2) * F->inv;
     tp[2] = (a[2] * y0 + a[4] * y1 + a[5] * y2) * F->inv;
     for (r = 0; r < 3; ++r) tn[r] = E[r] * tp[0] + E[3 + r] * tp[1] + E[6 + r] * tp[2];
-    if (isfinite(tn[0]) && isfinite(tn[1]) && isfinite(tn[2])) {
-        t[0] = tn[0];
-        t[1] = tn[1];
-        t[2] = tn[2];
-    }
+    if (!(isfinite(tn[0]) && isfinite(tn[1]) && isfinite(tn[2]))) return 0;
+    t[0] = tn[0];
+    t[1] = tn[1];
+    t[2] = tn[2];
+    return 1;
 }
 
 /* Solve the 6x6 SPD system A x = y by Cholesky (A is overwritten).  Returns 0 if not SPD. */
@@ -426,7 +438,7 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
     int idx[OP_POSE_MAX_POINTS];        /* seen emitters */
     int n, i, k, a, nseen = 0, ntry, used = -1, ijk[3] = {-1, -1, -1};
     unsigned smask = 0;
-    double R0[9], t0[3];
+    double R0[9], t0[3], Rn[9];
     /* best three triples so far (score, index) */
     double s0 = -1.0, s1 = -1.0, s2 = -1.0;
     int o[3] = {OP_POSE_MAX_TRIPLES, OP_POSE_MAX_TRIPLES, OP_POSE_MAX_TRIPLES};
@@ -588,7 +600,7 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
             return 0;
         }
         refit_setup(bs, nseen, &F);
-        for (pass = 0; pass < OP_POSE_OLAE_PASSES; ++pass) {
+        for (pass = 0; pass < ((flags & OP_POSE_ONE_PASS) ? 1 : OP_POSE_OLAE_PASSES); ++pass) {
             /* placed points in the R0 frame: u_i = R0^T (r_i b_i) = r_i c_i with c_i = R0^T b_i and
              * r_i = (R0 P_i + t0) . b_i = P_i . c_i + t0 . b_i */
             double u[3 * OP_POSE_MAX_POINTS], cu[3] = {0, 0, 0}, A[9], C[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
@@ -639,22 +651,21 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
                 fail_out(n, R, t, triple, residual_rad, residuals_rad);
                 return 0;
             }
-            /* t'' = cu - R'' cb; R = R0 R'', t = R0 t'' (kept if the refit is singular) */
-            for (i = 0; i < 3; ++i) tp[i] = cu[i] - (Rp[3 * i] * cb[0] + Rp[3 * i + 1] * cb[1] + Rp[3 * i + 2] * cb[2]);
-            for (i = 0; i < 3; ++i) {
-                for (k = 0; k < 3; ++k)
-                    R[3 * i + k] = R0[3 * i] * Rp[k] + R0[3 * i + 1] * Rp[3 + k] + R0[3 * i + 2] * Rp[6 + k];
-                t[i] = R0[3 * i] * tp[0] + R0[3 * i + 1] * tp[1] + R0[3 * i + 2] * tp[2];
+            mat3_mul(R0, Rp, Rn);
+            if (!refit_apply(&F, Ps, nseen, Rn, t0)) {
+                /* singular refit: OLAE's own t = R0 t'', t'' = cu - R'' cb */
+                for (i = 0; i < 3; ++i) tp[i] = cu[i] - (Rp[3 * i] * cb[0] + Rp[3 * i + 1] * cb[1] + Rp[3 * i + 2] * cb[2]);
+                for (i = 0; i < 3; ++i) t0[i] = R0[3 * i] * tp[0] + R0[3 * i + 1] * tp[1] + R0[3 * i + 2] * tp[2];
             }
-            refit_apply(&F, Ps, nseen, R, t);
-            if (!(isfinite(t[0]) && isfinite(t[1]) && isfinite(t[2]))) {
+            if (!(isfinite(t0[0]) && isfinite(t0[1]) && isfinite(t0[2]))) {
                 fail_out(n, R, t, triple, residual_rad, residuals_rad);
                 return 0;
             }
-            for (k = 0; k < 9; ++k) R0[k] = R[k];
-            for (k = 0; k < 3; ++k) t0[k] = t[k];
+            for (k = 0; k < 9; ++k) R0[k] = Rn[k];
         }
     }
+    for (k = 0; k < 9; ++k) R[k] = R0[k];
+    for (k = 0; k < 3; ++k) t[k] = t0[k];
     /* 6. optional Gauss-Newton on the bearing error */
     if (flags & OP_POSE_GAUSS_NEWTON) gauss_newton(Ps, bs, nseen, R, t);
     /* 7. angular residuals */

@@ -45,6 +45,8 @@
 
 /* flags of op_estimate_pose */
 #define OP_POSE_GAUSS_NEWTON 1
+/* one OLAE hand-off pass instead of OP_POSE_OLAE_PASSES (faster, a little less accurate under noise) */
+#define OP_POSE_ONE_PASS 2
 
 typedef struct {
     int i, j, k;            /* emitter indices; right angle at j */

@@ -398,7 +398,14 @@ static PyObject *core_estimate_pose(PyObject *self, PyObject *args)
         M *= dims[k];
     }
     if (vo != Py_None) {
-        va = (PyArrayObject *)PyArray_FROMANY(vo, NPY_UINT8, 0, NPY_MAXDIMS, NPY_ARRAY_IN_ARRAY);
+        /* a C-contiguous bool array is used in place (npy_bool is 0 / 1 in one byte); anything else is cast */
+        if (PyArray_Check(vo) && PyArray_TYPE((PyArrayObject *)vo) == NPY_BOOL &&
+            PyArray_IS_C_CONTIGUOUS((PyArrayObject *)vo)) {
+            va = (PyArrayObject *)vo;
+            Py_INCREF(vo);
+        } else {
+            va = (PyArrayObject *)PyArray_FROMANY(vo, NPY_UINT8, 0, NPY_MAXDIMS, NPY_ARRAY_IN_ARRAY);
+        }
         if (!va) goto fail;
         if (PyArray_SIZE(va) != M * tg->n) {
             PyErr_SetString(PyExc_ValueError, "visible must have shape (..., N) like the bearings");
