@@ -293,14 +293,43 @@ def read_gray(path: str):
     """Read an image as 8-bit grey; None if it cannot be read."""
     import cv2
 
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
+    try:
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    except cv2.error:  # e.g. a header claiming more pixels than CV_IO_MAX_IMAGE_PIXELS
         return None
-    if img.ndim == 3:
+    if img is None or img.size == 0:
+        return None
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    elif img.ndim == 3 and img.shape[2] in (3, 4):
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    if img.ndim != 2:
+        return None
     if img.dtype != np.uint8:
-        img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+        try:
+            img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+        except cv2.error:
+            return None
     return img
+
+
+def sharpness(gray) -> float:
+    """Steepest edges (99.9th percentile gradient, px^-1) over the image's contrast.
+
+    About 0.4 for a sharp board image, 0.1 for one blurred by a 4 px Gaussian.
+    """
+    import cv2
+
+    g = gray.astype(np.float32)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8
+    lo, hi = np.percentile(g, [1, 99])
+    return float(np.percentile(np.hypot(gx, gy), 99.9) / max(1.0, hi - lo))
+
+
+def _blur_hint(gray) -> str:
+    s = sharpness(gray)
+    return f"; the image looks blurred (sharpness {s:.2f}, sharp views ~0.3-0.5)" if s < 0.2 else ""
 
 
 def _refine_charuco(board: Board, gray, pts, ids, marker_corners):
@@ -358,7 +387,8 @@ def detect(board: Board, gray: np.ndarray, path: str = "", sb: bool = False) -> 
             found, corners = cv2.findChessboardCorners(
                 gray, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
         if not found or corners is None:
-            return Detection(path, False, "board not found (a chessboard must be wholly visible)", size)
+            return Detection(path, False, "board not found (a chessboard must be wholly visible)"
+                             + _blur_hint(gray), size)
         pts = corners.reshape(-1, 2).astype(np.float64)
         ids = np.arange(board.n_corners)
         win = 0
@@ -376,7 +406,10 @@ def detect(board: Board, gray: np.ndarray, path: str = "", sb: bool = False) -> 
     nmark = 0 if marker_ids is None else len(marker_ids)
     if ch_ids is None or len(ch_ids) == 0:
         why = "no ChArUco markers found" if nmark == 0 else f"{nmark} markers found but no ChArUco corner"
-        return Detection(path, False, f"board not found ({why})", size)
+        if nmark >= 4:
+            why += ("; a board printed with the other layout? try " +
+                    ("without --legacy" if board.legacy else "--legacy"))
+        return Detection(path, False, f"board not found ({why})" + _blur_hint(gray), size)
     ids = ch_ids.ravel().astype(int)
     pts = ch_corners.reshape(-1, 2).astype(np.float64)
     if len(ids) < MIN_CORNERS:

@@ -115,7 +115,9 @@ def test_occluded_and_blurred_views_are_handled(chess_run, charuco_run):
         assert v["status"] == "skipped" and "not found" in v["reason"]
     v = by["blurred_000000.png"]
     assert v["status"] in ("used", "rejected", "skipped")
-    if v["status"] != "used":
+    if v["status"] == "skipped":
+        assert "blurred" in v["reason"]
+    elif v["status"] == "rejected":
         assert v["reason"]
     # ChArUco: an occluded view is used with its remaining corners, which are accurate
     board = parse_board(CHARUCO)

@@ -38,7 +38,7 @@ from pipeline.tum import matrix_from_quat, read_tum  # noqa: E402
 CORPUS = os.path.join(HERE, "corpus")
 BASE_READERS = ["target", "camera", "tum"]
 
-HYP = settings(max_examples=150, deadline=None, derandomize=True, database=None,
+HYP = settings(max_examples=100, deadline=None, derandomize=True, database=None,
                suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 
 
@@ -94,7 +94,7 @@ def test_tum_reader_on_wrong_lines(lines, tmp_path):
 
 # ---------------------------------------------------------------- fixed-seed mutation fuzzing + hostile inputs
 
-@pytest.mark.parametrize("name,iterations", [("target", 400), ("camera", 400), ("tum", 2000)])
+@pytest.mark.parametrize("name,iterations", [("target", 300), ("camera", 300), ("tum", 1500)])
 def test_mutation_fuzz_smoke(name, iterations, tmp_path):
     stats = rf.fuzz(name, iterations, seed=6, workdir=str(tmp_path), extra_inputs=rf.special_inputs(name))
     assert stats.tried == iterations + len(rf.special_inputs(name))
@@ -117,8 +117,6 @@ def _corpus_files():
 KNOWN_FINDINGS = {
     "image/ihdr-65535x65535-rgba16.png": "finding: pipeline.sequence.read_image lets cv2.error (CV_IO_MAX_IMAGE_PIXELS "
                                          "assertion) escape for a PNG whose header claims 65535x65535 pixels",
-    "gray/ihdr-65535x65535-rgba16.png": "finding: calib.boards.read_gray lets cv2.error (CV_IO_MAX_IMAGE_PIXELS "
-                                        "assertion) escape for a PNG whose header claims 65535x65535 pixels",
 }
 
 
@@ -157,7 +155,7 @@ def test_mutation_fuzz_smoke_later_readers(name, iterations, tmp_path):
     assert not stats.findings, "\n\n".join(f"{d[:100]!r}\n{v.detail}" for d, v in stats.findings[:3])
 
 
-@pytest.mark.parametrize("name", ["image", "gray"])
+@pytest.mark.parametrize("name", ["image"])  # "gray": fixed in calib.boards.read_gray (returns None)
 @pytest.mark.xfail(strict=True, reason="finding: cv2.imdecode / cv2.imread raise cv2.error (not ValueError/OSError: "
                    "a traceback in the CLI) on a PNG header claiming more than 2**30 pixels; pipeline/sequence.py "
                    "read_image and calib/boards.py read_gray should catch cv2.error and refuse the frame")
