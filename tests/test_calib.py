@@ -201,3 +201,64 @@ def test_calibrate_views_models_and_uncertainty(chess_run):
     # with fewer views the projection is more uncertain than with all of them
     rep = json.load(open(base / "report" / "report.json"))
     assert np.median(sig) > rep["projection_uncertainty_px"]["median"]
+
+
+def test_rendered_corners_are_unbiased(chess_run):
+    """Pixel-centre conventions: detected corners of the rendered views have no mean offset from truth."""
+    import csv
+
+    good = chess_run[1]
+    board = parse_board(CHESS)
+    rows = list(csv.DictReader(open(good / "corners.csv")))
+    errs = []
+    for i in range(10):
+        d = detect(board, read_gray(str(good / "views" / f"{i:06d}.png")))
+        if not d.ok:
+            continue
+        tru = np.array([[float(r["u"]), float(r["v"])] for r in rows if int(r["view"]) == i])
+        e = d.image_points - tru
+        if np.abs(d.image_points[::-1] - tru).mean() < np.abs(e).mean():  # 180-degree corner order
+            e = d.image_points[::-1] - tru
+        errs.append(e)
+    e = np.concatenate(errs)
+    assert len(errs) >= 8
+    assert np.all(np.abs(e.mean(axis=0)) < 0.01)
+    assert np.sqrt(np.mean(np.sum(e * e, axis=1))) < 0.1
+    # and corners.csv is the camera model's projection of the true board pose
+    truth = load_camera(good / "camera.yaml")
+    Rs, ts = read_board_poses(str(good / "board_poses.csv"))
+    uv = truth.project(board.object_points() @ Rs[3].T + ts[3])
+    tru = np.array([[float(r["u"]), float(r["v"])] for r in rows if int(r["view"]) == 3])
+    assert np.allclose(uv, tru, atol=1e-9)
+
+
+def test_render_board_same_seed_same_bytes(tmp_path):
+    for d in ("a", "b"):
+        assert main(["render-board", str(tmp_path / d), "--board", CHARUCO, "--views", "2", "--seed", "7",
+                     "--supersample", "2", "--quiet"]) == 0
+    for f in ("views/000000.png", "views/000001.png", "corners.csv", "board_poses.tum", "camera.yaml"):
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
+
+
+def test_render_board_bad_input(tmp_path, capsys):
+    assert main(["render-board", str(tmp_path / "x"), "--views", "0", "--quiet"]) == 2
+    assert main(["render-board", str(tmp_path / "x"), "--camera", "nosuchcam", "--quiet"]) == 2
+    assert main(["render-board", str(tmp_path / "x"), "--occlude", "2", "--quiet"]) == 2
+    assert main(["render-board", str(tmp_path / "x"), "--supersample", "0", "--quiet"]) == 2
+    (tmp_path / "file").write_text("")
+    assert main(["render-board", str(tmp_path / "file" / "x"), "--views", "1", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "cannot create output folder" in err
+
+
+def test_sb_detector(chess_run):
+    good = chess_run[1]
+    import csv
+
+    board = parse_board(CHESS)
+    rows = list(csv.DictReader(open(good / "corners.csv")))
+    d = detect(board, read_gray(str(good / "views" / "000000.png")), sb=True)
+    assert d.ok
+    tru = np.array([[float(r["u"]), float(r["v"])] for r in rows if int(r["view"]) == 0])
+    e = min(np.abs(d.image_points - tru).max(), np.abs(d.image_points[::-1] - tru).max())
+    assert e < 0.5
