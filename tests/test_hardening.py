@@ -149,13 +149,26 @@ def test_mutation_fuzz_smoke_later_readers(name, iterations, tmp_path):
         pytest.skip(f"reader {name!r} not available")
     import extra_readers
 
-    hostile = [h for h in rf.special_inputs(name) if h != extra_readers.hostile_pngs()[6]]  # that one: xfail below
+    hostile = rf.special_inputs(name)
+    if name == "image":  # that one is a known finding: strict xfail below
+        hostile = [h for h in hostile if h != extra_readers.hostile_pngs()[6]]
     stats = rf.fuzz(name, iterations, seed=6, workdir=str(tmp_path), extra_inputs=hostile)
     assert stats.accepted > 0 and stats.rejected > 0
     assert not stats.findings, "\n\n".join(f"{d[:100]!r}\n{v.detail}" for d, v in stats.findings[:3])
 
 
-@pytest.mark.parametrize("name", ["image"])  # "gray": fixed in calib.boards.read_gray (returns None)
+def test_gray_reader_refuses_a_header_claiming_huge_dimensions(tmp_path):
+    """Regression: calib.boards.read_gray let cv2.error escape here (fixed there: it returns None)."""
+    _load_extra_readers()
+    if "gray" not in rf.READERS:
+        pytest.skip("calib.boards not available")
+    import extra_readers
+
+    v = rf.run_one("gray", extra_readers.hostile_pngs()[6], str(tmp_path))
+    assert v.status == "rejected", v.detail
+
+
+@pytest.mark.parametrize("name", ["image"])  # "gray": fixed in calib.boards.read_gray (returns None), test above
 @pytest.mark.xfail(strict=True, reason="finding: cv2.imdecode / cv2.imread raise cv2.error (not ValueError/OSError: "
                    "a traceback in the CLI) on a PNG header claiming more than 2**30 pixels; pipeline/sequence.py "
                    "read_image and calib/boards.py read_gray should catch cv2.error and refuse the frame")
