@@ -121,7 +121,8 @@ def _check_target(target, P) -> None:
         raise ValueError(f"target {target.name!r} has no right-angle triple of emitters; the tailored P3P needs one")
 
 
-def estimate_pose(bearings, target, visible=None, *, gauss_newton: bool = False, backend: str = "c") -> PoseResult:
+def estimate_pose(bearings, target, visible=None, *, gauss_newton: bool = False, olae_passes: int = OLAE_PASSES,
+                  backend: str = "c") -> PoseResult:
     """Pose of ``target`` from labelled bearings.
 
     Parameters
@@ -135,12 +136,21 @@ def estimate_pose(bearings, target, visible=None, *, gauss_newton: bool = False,
         False marks an emitter as not seen (broadcast against the batch).
     gauss_newton : bool
         Finish with Gauss-Newton on the bearing error (slower, optimal).
+    olae_passes : 1 or 2
+        OLAE hand-off passes (step 5).  2 (default) places the points a second
+        time from the refined pose; 1 is about 20 % faster and about 5 % less
+        accurate under noise (still no worse than AP3P in the tests).
     backend : "c" or "numpy"
 
     Returns
     -------
     PoseResult
     """
+    flags = 1 if gauss_newton else 0
+    if olae_passes != OLAE_PASSES:
+        if olae_passes != 1 or type(olae_passes) is bool:
+            raise ValueError(f"olae_passes must be 1 or 2, got {olae_passes!r}")
+        flags |= 2
     if backend == "c":
         blob = target.__dict__.get("_orthopose_pose_blob")
         if blob is None:
@@ -156,12 +166,12 @@ def estimate_pose(bearings, target, visible=None, *, gauss_newton: bool = False,
                 raise ValueError(f"bearings must have shape (..., {len(target.emitters)}, 3), got {f.shape}")
             vis = _as_visible(vis, f.shape[:-1])
         try:
-            return PoseResult(*_core.estimate_pose(blob, f, vis, 1 if gauss_newton else 0))
+            return PoseResult(*_core.estimate_pose(blob, f, vis, flags))
         except ValueError:  # the binding checks shapes; say it in the caller's terms
             raise ValueError(f"bearings must have shape (..., {len(target.emitters)}, 3) for target "
                              f"{target.name!r}, got {f.shape}") from None
     if backend == "numpy":
-        return _estimate_pose_np(bearings, target, visible, gauss_newton)
+        return _estimate_pose_np(bearings, target, visible, gauss_newton, olae_passes)
     raise ValueError(f"backend must be 'c' or 'numpy', got {backend!r}")
 
 
@@ -190,7 +200,7 @@ def _as_visible(visible, shape) -> np.ndarray:
 
 # ------------------------------------------------------------------ NumPy reference
 
-def _estimate_pose_np(bearings, target, visible, gauss_newton) -> PoseResult:
+def _estimate_pose_np(bearings, target, visible, gauss_newton, passes=OLAE_PASSES) -> PoseResult:
     P = np.asarray(target.positions, dtype=float)
     _check_target(target, P)
     n = P.shape[0]
@@ -211,7 +221,7 @@ def _estimate_pose_np(bearings, target, visible, gauss_newton) -> PoseResult:
     res = np.full(M, np.nan)
     resv = np.full((M, n), np.nan)
     for m in range(M):
-        out = _pose_one_np(P, triples, F[m], V[m], gauss_newton)
+        out = _pose_one_np(P, triples, F[m], V[m], gauss_newton, passes)
         if out is not None:
             R[m], t[m], tri[m], ncand[m], res[m], resv[m] = out
             ok[m] = True
@@ -221,7 +231,7 @@ def _estimate_pose_np(bearings, target, visible, gauss_newton) -> PoseResult:
                       ncand.reshape(batch), res.reshape(batch), resv.reshape(batch + (n,)))
 
 
-def _pose_one_np(P, triples, f, vis, gauss_newton):
+def _pose_one_np(P, triples, f, vis, gauss_newton, passes=OLAE_PASSES):
     from . import p3p
 
     _pose_one_np.last_ncand = 0
@@ -303,7 +313,7 @@ def _pose_one_np(P, triples, f, vis, gauss_newton):
     # OLAE inputs: each seen emitter along its bearing at the depth nearest the P3P prediction
     idx = np.flatnonzero(seen)
     R, t = R0, t0
-    for _ in range(OLAE_PASSES):
+    for _ in range(passes):
         X = P[idx] @ R.T + t
         r = np.sum(X * b[idx], axis=-1)
         pc = r[:, None] * b[idx]

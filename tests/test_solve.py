@@ -269,3 +269,46 @@ def test_garbage_bearings_give_rotations_or_nan(name):
         assert np.all(np.isfinite(r.residual_rad[r.ok]))
     r = estimate_pose(f[:100] * 1e300, T, vis[:100])  # the norm overflows: treated as corrupt, never garbage
     assert not r.ok.any() and np.all(np.isnan(r.R))
+
+
+def test_one_pass_option_exact_and_matches_numpy(target):
+    rng = np.random.default_rng(18)
+    f, vis, R, t = noiseless(target, 200, rng)
+    r = estimate_pose(f, target, vis, olae_passes=1)
+    assert r.ok.all() and np.max(np.abs(r.R - R)) < 1e-9 and np.max(np.abs(r.t - t)) < 1e-9
+    fn = f[:100] + rng.normal(size=f[:100].shape) * 2e-4
+    a = estimate_pose(fn, target, vis[:100], olae_passes=1)
+    b = estimate_pose(fn, target, vis[:100], olae_passes=1, backend="numpy")
+    np.testing.assert_array_equal(a.triple, b.triple)
+    np.testing.assert_allclose(a.R, b.R, atol=1e-9)
+    np.testing.assert_allclose(a.t, b.t, atol=1e-9)
+    # one pass is a different (cheaper) estimate than the default two under noise
+    two = estimate_pose(fn, target, vis[:100])
+    assert np.max(np.abs(two.R - a.R)) > 1e-9
+    for bad in (0, 3, 1.5, True, "1"):
+        with pytest.raises(ValueError):
+            estimate_pose(f[:2], target, olae_passes=bad)
+
+
+def test_visibility_forms_agree(target):
+    """bool C-contiguous (used in place), non-contiguous bool, uint8, int and broadcast masks: same result."""
+    rng = np.random.default_rng(19)
+    f, vis, _, _ = noiseless(target, 60, rng)
+    f = f + rng.normal(size=f.shape) * 1e-4
+    ref = estimate_pose(f, target, vis)
+    wide = np.zeros((60, 2 * vis.shape[1]), bool)
+    wide[:, ::2] = vis
+    for v in (vis.copy(), wide[:, ::2], vis.astype(np.uint8), vis.astype(np.int64) * 7, vis.tolist()):
+        r = estimate_pose(f, target, v)
+        np.testing.assert_array_equal(r.R, ref.R)
+        np.testing.assert_array_equal(r.residuals_rad, ref.residuals_rad)
+    # one row for the whole batch, and a single frame with its own row
+    r = estimate_pose(f, target, vis[0])
+    np.testing.assert_array_equal(r.R, estimate_pose(f, target, np.broadcast_to(vis[0], vis.shape).copy()).R)
+    r1 = estimate_pose(f[3], target, vis[3])
+    np.testing.assert_array_equal(r1.R, ref.R[3])
+    # bearings: a non-contiguous or byte-swapped float64 array gives the same as the contiguous one
+    wf = np.zeros((60, 8, 6))
+    wf[..., ::2] = f
+    np.testing.assert_array_equal(estimate_pose(wf[..., ::2], target, vis).R, ref.R)
+    np.testing.assert_array_equal(estimate_pose(f.astype(">f8"), target, vis).R, ref.R)

@@ -366,15 +366,25 @@ PyDoc_STRVAR(core_estimate_pose_doc,
 "-> (R (...,3,3), t (...,3), ok (...) bool, triple (...,3) intc, n_candidates (...) intc,\n"
 "    residual_rad (...), residuals_rad (...,N)).  flags: 1 = Gauss-Newton.");
 
-static PyObject *core_estimate_pose(PyObject *self, PyObject *args)
+static PyObject *core_estimate_pose(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     PyObject *to, *fo, *vo;
     int flags, nd, k;
+    long lflags;
     PyArrayObject *fa = NULL, *va = NULL, *out[7] = {NULL, NULL, NULL, NULL, NULL, NULL, NULL};
     const op_pose_target *tg;
     npy_intp dims[NPY_MAXDIMS + 1], M = 1;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OOOi", &to, &fo, &vo, &flags)) return NULL;
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "estimate_pose(target, bearings, visible, flags): 4 arguments");
+        return NULL;
+    }
+    to = args[0];
+    fo = args[1];
+    vo = args[2];
+    lflags = PyLong_AsLong(args[3]);
+    if (lflags == -1 && PyErr_Occurred()) return NULL;
+    flags = (int)lflags;
     if (!PyArray_Check(to) || PyArray_TYPE((PyArrayObject *)to) != NPY_DOUBLE ||
         !PyArray_IS_C_CONTIGUOUS((PyArrayObject *)to) ||
         PyArray_NBYTES((PyArrayObject *)to) < (npy_intp)sizeof(op_pose_target)) {
@@ -386,8 +396,15 @@ static PyObject *core_estimate_pose(PyObject *self, PyObject *args)
         PyErr_SetString(PyExc_ValueError, "target: corrupt pose target");
         return NULL;
     }
-    fa = (PyArrayObject *)PyArray_FROMANY(fo, NPY_DOUBLE, 2, NPY_MAXDIMS, NPY_ARRAY_IN_ARRAY);
-    if (!fa) return NULL;
+    if (PyArray_Check(fo) && PyArray_TYPE((PyArrayObject *)fo) == NPY_DOUBLE &&
+        PyArray_IS_C_CONTIGUOUS((PyArrayObject *)fo) && PyArray_ISNOTSWAPPED((PyArrayObject *)fo) &&
+        PyArray_ISALIGNED((PyArrayObject *)fo) && PyArray_NDIM((PyArrayObject *)fo) >= 2) {
+        fa = (PyArrayObject *)fo; /* already what the loop reads: used in place */
+        Py_INCREF(fo);
+    } else {
+        fa = (PyArrayObject *)PyArray_FROMANY(fo, NPY_DOUBLE, 2, NPY_MAXDIMS, NPY_ARRAY_IN_ARRAY);
+        if (!fa) return NULL;
+    }
     nd = PyArray_NDIM(fa);
     if (PyArray_DIM(fa, nd - 1) != 3 || PyArray_DIM(fa, nd - 2) != tg->n) {
         PyErr_Format(PyExc_ValueError, "bearings must have shape (..., %d, 3)", tg->n);
@@ -451,7 +468,13 @@ static PyObject *core_estimate_pose(PyObject *self, PyObject *args)
     }
     Py_DECREF(fa);
     Py_XDECREF(va);
-    return Py_BuildValue("NNNNNNN", out[0], out[1], out[2], out[3], out[4], out[5], out[6]);
+    fa = va = NULL;
+    {
+        PyObject *res = PyTuple_New(7);
+        if (!res) goto fail;
+        for (k = 0; k < 7; k++) PyTuple_SET_ITEM(res, k, (PyObject *)out[k]); /* steals */
+        return res;
+    }
 fail:
     Py_XDECREF(fa);
     Py_XDECREF(va);
@@ -899,7 +922,7 @@ static PyMethodDef core_methods[] = {
     {"olae_tailored", core_olae_tailored, METH_VARARGS, core_olae_tailored_doc},
 #ifdef OP_HAVE_POSE
     {"pose_target_init", core_pose_target_init, METH_VARARGS, core_pose_target_init_doc},
-    {"estimate_pose", core_estimate_pose, METH_VARARGS, core_estimate_pose_doc},
+    {"estimate_pose", (PyCFunction)(void (*)(void))core_estimate_pose, METH_FASTCALL, core_estimate_pose_doc},
 #endif
     /* ----- methods: bench ----- */
 #ifdef OP_BENCH_HAVE_P3P
