@@ -31,20 +31,21 @@ def add_parser(sub) -> None:
                    help="distortion model: 5, 8 or 4 (fisheye) coefficients")
     p.add_argument("--sb", action="store_true", help="chessboard: use cv2.findChessboardCornersSB")
     p.add_argument("--no-reject", action="store_true", help="keep every detected view (no outlier rejection)")
-    p.add_argument("--reject-factor", type=float, default=3.0,
+    p.add_argument("--reject-factor", type=float, default=3.0, metavar="F",
                    help="drop the worst view while its RMS > max(F x median, median + MARGIN)")
-    p.add_argument("--reject-margin", type=float, default=0.2, help="MARGIN of the rule above (px)")
-    p.add_argument("--corner-factor", type=float, default=5.0,
+    p.add_argument("--reject-margin", type=float, default=0.2, metavar="MARGIN", help="MARGIN of the rule above (px)")
+    p.add_argument("--corner-factor", type=float, default=5.0, metavar="F",
                    help="then drop single corners with residual > max(F x median corner residual, CMARGIN)")
-    p.add_argument("--corner-margin", type=float, default=0.25, metavar="CMARGIN", help="(px)")
-    p.add_argument("--min-views", type=int, default=None, help="fewest usable views accepted (default per model)")
+    p.add_argument("--corner-margin", type=float, default=0.25, metavar="CMARGIN", help="CMARGIN of the rule above (px)")
+    p.add_argument("--min-views", type=int, default=None, metavar="N",
+                   help="fewest usable views accepted (None: 3 plumb_bob/fisheye, 5 rational)")
     p.add_argument("--skip-unreadable", action="store_true",
                    help="list and skip images that cannot be read instead of stopping")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_calibrate)
 
     b = sub.add_parser("board", help="write a printable calibration board image",
-                       description="Write the board as a PNG for printing at 100 %% scale, with its scale written "
+                       description="Write the board as a PNG for printing at 100 % scale, with its scale written "
                                    "on it and a check bar.",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     b.add_argument("spec", metavar="SPEC", help=BOARD_HELP)
