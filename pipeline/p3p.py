@@ -46,8 +46,9 @@ What differs from the original paper's code (all documented in the README):
   root (closed form; the C core takes its cube root by a bit estimate and
   two Halley steps, the second folded into Cardano's division, mirrored
   here) gets one Newton step; complex root pairs
-  are skipped; then the three depths of every candidate get one Gauss-Newton
-  step (a second changed no protocol figure), as Lambda Twist does,
+  are skipped; then the three depths of every candidate whose distance
+  equations miss by more than ``GN_TOL = 1e-13`` (relative) get one
+  Gauss-Newton step (a second changed no protocol figure), as Lambda Twist does,
   with the distance residual written ``(l_i - l_j)^2 + l_i l_j |f_i - f_j|^2 -
   d_ij^2`` (no cancellation of range-sized squares, insensitive to the
   last-bit norm of the bearings); a candidate whose depths then miss the
@@ -79,11 +80,12 @@ ACCEPT_TOL = 1e-8
 COS_TOL = 1e-6
 
 #: polishing: guarded Newton steps on the quartic, Newton steps on the resolvent cubic,
-#: Gauss-Newton steps on the three depths (the C core uses the same counts)
+#: and the Gauss-Newton test below (the C core uses the same values)
 QUARTIC_NEWTON = 0
 CBRT_HALLEY = 2  # the second folded into Cardano's division (_cardano_root)
 CUBIC_NEWTON = 1
-GN_ITERATIONS = 1
+#: a candidate whose distance equations hold to GN_TOL (relative) skips the Gauss-Newton step
+GN_TOL = 1e-13
 
 VARIANTS = ("kneip", "kneip_normalized", "kneip_orthogonal", "kneip_square")
 
@@ -375,8 +377,11 @@ def _depths(fr, roots, real, p1, p2, d12):
     return np.stack([l1, l2, l3], axis=-1), ok
 
 
-def _polish_depths(lam, ok, fr, d2, iterations=None):
+def _polish_depths(lam, ok, fr, d2, gn_tol=None):
     """Gauss-Newton on ``|l_i f_i - l_j f_j|^2 = d_ij^2``; drop non-roots and non-positive depths.
+
+    One step, only for the candidates whose distance equations miss by more
+    than ``gn_tol`` (relative; default GN_TOL; 0 polishes every candidate).
 
     ``d2 (N,3)`` squared distances (12, 23, 13).  The residual is evaluated as
     ``(l_i - l_j)^2 + l_i l_j |f_i - f_j|^2 - d_ij^2``: no cancellation between
@@ -386,8 +391,8 @@ def _polish_depths(lam, ok, fr, d2, iterations=None):
     g12, g23, g13 = (fr[k][:, None] for k in ("g12", "g23", "g13"))
     c12, c23, c13 = 1.0 - 0.5 * g12, 1.0 - 0.5 * g23, 1.0 - 0.5 * g13
     D12, D23, D13 = d2[:, 0:1], d2[:, 1:2], d2[:, 2:3]
-    if iterations is None:
-        iterations = GN_ITERATIONS
+    if gn_tol is None:
+        gn_tol = GN_TOL
 
     def half_residuals(lam):
         l1, l2, l3 = lam[..., 0], lam[..., 1], lam[..., 2]
@@ -395,20 +400,22 @@ def _polish_depths(lam, ok, fr, d2, iterations=None):
                 0.5 * ((l2 - l3) ** 2 + l2 * l3 * g23 - D23),
                 0.5 * ((l1 - l3) ** 2 + l1 * l3 * g13 - D13))
 
-    # half Jacobian J = [[ja, jb, 0], [0, jc, jd], [je, 0, jf]] at the start, solved
-    # by its adjugate (as the C core: no 3x3 inverse formed; reused if iterations > 1)
+    h12, h23, h13 = half_residuals(lam)
+    half_gn = 0.5 * gn_tol
+    converged = (np.abs(h12) <= half_gn * D12) & (np.abs(h23) <= half_gn * D23) & (np.abs(h13) <= half_gn * D13)
+    # the others: one step, half Jacobian J = [[ja, jb, 0], [0, jc, jd], [je, 0, jf]]
+    # solved by its adjugate (as the C core: no 3x3 inverse formed)
     l1, l2, l3 = lam[..., 0], lam[..., 1], lam[..., 2]
     ja, jb = l1 - c12 * l2, l2 - c12 * l1
     jc, jd = l2 - c23 * l3, l3 - c23 * l2
     je, jf = l1 - c13 * l3, l3 - c13 * l1
     det = ja * jc * jf + jb * jd * je
     inv = np.where(det != 0.0, 1.0 / np.where(det != 0.0, det, 1.0), 0.0)
-    for _ in range(iterations):
-        h12, h23, h13 = half_residuals(lam)
-        X = jf * h23 - jd * h13
-        lam = lam - np.stack([(jc * jf * h12 - jb * X) * inv,
+    X = jf * h23 - jd * h13
+    stepped = lam - np.stack([(jc * jf * h12 - jb * X) * inv,
                               (jd * je * h12 + ja * X) * inv,
                               (jc * (ja * h13 - je * h12) + jb * je * h23) * inv], axis=-1)
+    lam = np.where(converged[..., None], lam, stepped)
     # accept: the three distance equations hold to ACCEPT_TOL (relative), depths > 0
     h12, h23, h13 = half_residuals(lam)
     half_tol = 0.5 * ACCEPT_TOL

@@ -19,9 +19,10 @@
  *     depths l1 = |CP1| = d12 (b sin + cos)(alpha) (sine rule),
  *     l2 = |CP2| = d12 sin(alpha) / sin(beta), l3 = |CP3| in the target frame
  *     (needs sin(theta)^2 only: the sign of theta never matters).
- *  5. Gauss-Newton on |l_i f_i - l_j f_j|^2 = d_ij^2 in the cancellation-free
- *     form (l_i - l_j)^2 + l_i l_j |f_i - f_j|^2 (one step: the second changed
- *     no protocol figure); a candidate whose
+ *  5. the distance equations |l_i f_i - l_j f_j|^2 = d_ij^2 in the
+ *     cancellation-free form (l_i - l_j)^2 + l_i l_j |f_i - f_j|^2; where they
+ *     miss by more than OP_GN_TOL, one Gauss-Newton step on the depths (a
+ *     second changed no protocol figure); a candidate whose
  *     relative residual then exceeds 1e-8, or with a depth <= 0, is dropped.
  *  6. pose from the camera-frame points X_i = l_i f_i: the target-frame axes
  *     in the camera are ex = (X2 - X1) / d12, ey = (X3 - X1 - p1 ex) / p2,
@@ -41,7 +42,15 @@
 /* polishing (the NumPy reference uses the same counts) */
 #define OP_QUARTIC_NEWTON 0
 #define OP_CUBIC_NEWTON 1
-#define OP_GN_ITERATIONS 1 /* op_polish_depths does exactly one */
+/* a candidate whose three distance equations already hold to OP_GN_TOL
+ * (relative) skips the Gauss-Newton step: at 1e-13 nearly every one does, the
+ * branch is predictable and the protocol stays far inside the thresholds
+ * (1e5 trials: median 5.6e-14, 99.9th pct 2.5e-12); 0 polishes every
+ * candidate (median 2.3e-14, 99.9th 3.3e-13) for ~10% more time; 1e-14
+ * polishes about half of them and mispredicts as often: no faster than 0 */
+#ifndef OP_GN_TOL
+#define OP_GN_TOL 1e-13
+#endif
 
 /* camera-side quantities of one problem */
 typedef struct {
@@ -223,39 +232,41 @@ static inline int op_depths(const op_tau *T, double root, double p1, double p2, 
     return 1;
 }
 
-/* Step 5: OP_GN_ITERATIONS (= 1) Gauss-Newton step on the three distance
- * equations (D = squared distances 12, 23, 13) for the k candidates, then the
- * acceptance test; accepted depth triples are compacted to the front of l, in
- * order.  Returns how many. */
+/* Step 5 for the k candidates (a separate loop after the depths: fusing the
+ * two measured 7% slower): the three distance equations (D = squared
+ * distances 12, 23, 13) as half residuals; where one misses by more than
+ * OP_GN_TOL (relative), one Gauss-Newton step on the depths; then the
+ * acceptance test.  Accepted depth triples are compacted to the front of l,
+ * in order.  Returns how many. */
 static inline int op_polish_depths(const op_tau *T, const double D[3], int k, double l[4][3])
 {
-    const double c12 = 1.0 - 0.5 * T->g12, c23 = 1.0 - 0.5 * T->g23, c13 = 1.0 - 0.5 * T->g13;
     const double g12 = T->g12, g23 = T->g23, g13 = T->g13;
     const double t12 = 0.5 * OP_ACCEPT_TOL * D[0], t23 = 0.5 * OP_ACCEPT_TOL * D[1],
                  t13 = 0.5 * OP_ACCEPT_TOL * D[2];
+    const double s12 = 0.5 * OP_GN_TOL * D[0], s23 = 0.5 * OP_GN_TOL * D[1], s13 = 0.5 * OP_GN_TOL * D[2];
     int i, n = 0;
     for (i = 0; i < k; i++) {
-        /* one Gauss-Newton step: half Jacobian [[ja, jb, 0], [0, jc, jd], [je, 0, jf]]
-         * solved by its adjugate (no 3x3 inverse formed); the candidates are
-         * independent, the CPU overlaps them. */
         double l1 = l[i][0], l2 = l[i][1], l3 = l[i][2];
-        const double ja = l1 - c12 * l2, jb = l2 - c12 * l1;
-        const double jc = l2 - c23 * l3, jd = l3 - c23 * l2;
-        const double je = l1 - c13 * l3, jf = l3 - c13 * l1;
-        const double det = ja * jc * jf + jb * jd * je;
-        const double inv = (det != 0.0) ? 1.0 / det : 0.0;
         double h12 = 0.5 * ((l1 - l2) * (l1 - l2) + l1 * l2 * g12 - D[0]);
         double h23 = 0.5 * ((l2 - l3) * (l2 - l3) + l2 * l3 * g23 - D[1]);
         double h13 = 0.5 * ((l1 - l3) * (l1 - l3) + l1 * l3 * g13 - D[2]);
-        {
+        if (!(fabs(h12) <= s12 && fabs(h23) <= s23 && fabs(h13) <= s13)) {
+            /* not converged: one Gauss-Newton step, half Jacobian
+             * [[ja, jb, 0], [0, jc, jd], [je, 0, jf]] solved by its adjugate */
+            const double c12 = 1.0 - 0.5 * g12, c23 = 1.0 - 0.5 * g23, c13 = 1.0 - 0.5 * g13;
+            const double ja = l1 - c12 * l2, jb = l2 - c12 * l1;
+            const double jc = l2 - c23 * l3, jd = l3 - c23 * l2;
+            const double je = l1 - c13 * l3, jf = l3 - c13 * l1;
+            const double det = ja * jc * jf + jb * jd * je;
+            const double inv = (det != 0.0) ? 1.0 / det : 0.0;
             const double X = jf * h23 - jd * h13;
             l1 -= (jc * jf * h12 - jb * X) * inv;
             l2 -= (jd * je * h12 + ja * X) * inv;
             l3 -= (jc * (ja * h13 - je * h12) + jb * je * h23) * inv;
+            h12 = 0.5 * ((l1 - l2) * (l1 - l2) + l1 * l2 * g12 - D[0]);
+            h23 = 0.5 * ((l2 - l3) * (l2 - l3) + l2 * l3 * g23 - D[1]);
+            h13 = 0.5 * ((l1 - l3) * (l1 - l3) + l1 * l3 * g13 - D[2]);
         }
-        h12 = 0.5 * ((l1 - l2) * (l1 - l2) + l1 * l2 * g12 - D[0]);
-        h23 = 0.5 * ((l2 - l3) * (l2 - l3) + l2 * l3 * g23 - D[1]);
-        h13 = 0.5 * ((l1 - l3) * (l1 - l3) + l1 * l3 * g13 - D[2]);
         /* accept: relative residuals within OP_ACCEPT_TOL, depths > 0; NaN fails */
         if (fabs(h12) <= t12 && fabs(h23) <= t23 && fabs(h13) <= t13 && l1 > 0.0 && l2 > 0.0 && l3 > 0.0) {
             l[n][0] = l1;
