@@ -31,7 +31,10 @@
    object-space error ``sum |(I - b_i b_i^T)(R P_i + t)|^2`` (closed form, 3x3).
    OLAE ties ``t`` to the centroid of the P3P-placed points (ch. V.H, Fig. 21);
    the refit gives the bearings' own best ``t``.  This hand-off runs twice
-   (``OLAE_PASSES``): the second pass places the points from the refined pose.
+   (``OLAE_PASSES``; ``olae_passes=1`` for once): the second pass places the
+   points from the refined pose.  On the test protocol (lowcost640, 1-10 m,
+   1500 views) median rotation errors, deg: 3U at 0.1 px AP3P 2.67, one pass
+   2.41, two 2.31; at 1 px AP3P 27.4, one 26.0, two 25.5 (1U alike).
    Over 2000 noisy demo frames (3U, 0.1 px) one pass gives median errors of
    2.51 deg / 6.06e-3 of range, two passes 2.42 deg / 5.98e-3, AP3P 2.54 deg /
    6.49e-3, Gauss-Newton 1.82 deg / 4.98e-3; OLAE's own ``t`` (no refit) is
@@ -48,7 +51,9 @@ residuals NaN, ``triple`` -1.
 
 ``backend="c"`` runs ``op_estimate_pose`` (``pipeline/core/pose.c``) looping
 over the batch in C; ``backend="numpy"`` is the readable per-frame reference
-below, which agrees with it to 1e-9.  The per-target C struct (positions,
+below, which agrees with it to 1e-9.  A float64 bearings array and a bool
+``visible`` array of the batch shape, both C-contiguous, reach the C loop
+without a copy (anything else is converted first).  The per-target C struct (positions,
 triples, P3P geometry) is built once per :class:`~pipeline.target.Target`
 and cached on it, so treat a target as immutable once it has been used here.
 """

@@ -9,19 +9,26 @@
  *     |(b_j - b_i) x (b_k - b_i)| (twice the area of the bearing triangle on
  *     the unit sphere: wide, non-degenerate view of the corner) is tried
  *     first, then the next best, up to OP_POSE_TRIPLE_TRIES triples, until
- *     P3P gives a candidate; if no right-angle triple is seen at all (4
+ *     P3P gives a candidate (ties in target order; only the triples whose
+ *     right-angle vertex is seen are looked at, through per-vertex lists made
+ *     at init); if no right-angle triple is seen at all (4
  *     alternate vertices of a box), the general op_p3p_kneip runs on the seen
  *     triple of largest bearing-triangle area, in the body frame;
  *  3. tailored P3P (op_p3p_kneip_square when a == b, op_p3p_kneip_orthogonal
  *     otherwise, on the geometry precomputed per triple), candidates mapped to
  *     the body frame with the triple's canonical->body transform;
  *  4. the candidate with the smallest sum over the other seen emitters of
- *     |b_i - unit(R P_i + t)|^2 (squared chord of the angular error) is kept;
+ *     |b_i - unit(R P_i + t)|^2 (squared chord of the angular error) is kept
+ *     (a candidate's sum is abandoned once it reaches the best so far);
  *  5. OLAE inputs as thesis ch. V.A, for every seen emitter: p'_i = (X_i . b_i) b_i
  *     with X_i the P3P prediction; OLAE relative to the P3P rotation (no CRP
  *     singularity); unit weights;
  *     then t refitted for that R: argmin sum |(I - b b^T)(R P_i + t)|^2 (closed form);
- *     OP_POSE_OLAE_PASSES such passes, each placing the points from the last pose;
+ *     OP_POSE_OLAE_PASSES such passes (1 with OP_POSE_ONE_PASS), each placing the
+ *     points from the last pose.  Once per frame: centroid and scatter B of the
+ *     seen body points and the refit's 3x3 normal matrix (bearings only); per
+ *     pass only the placed-point moments, one 3x3 CRP solve and the refit's
+ *     right-hand side;
  *  6. optional (OP_POSE_GAUSS_NEWTON): Gauss-Newton on the tangent-plane bearing
  *     error r_i = (b_i x X_i) / (b_i . X_i) over every seen emitter (ch. V.H's
  *     optimal estimate), at most OP_POSE_GN_MAX_ITER steps, a step kept unless it
