@@ -468,7 +468,7 @@ int op_orthogonal_geometry_init(op_orthogonal_geometry *g, double a, double b)
 }
 
 /* Step 6 for the canonical frame: ex = X2 - X1, ey = (X3 - X2) / u (units of a). */
-static void op_pose_canonical(const double f[9], const double l[3], double inv_u, double a, double R[9],
+static inline void op_pose_canonical(const double f[9], const double l[3], double inv_u, double a, double R[9],
                               double t[3])
 {
     double ex[3], ey[3], ez[3];
