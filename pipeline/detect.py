@@ -75,6 +75,7 @@ class DetectConfig:
     psf_sigma: float = 1.2
     group_distance: float = 7.0
     fit_radius: float = 3.0
+    mosaic_pad: int = 8
 
 
 @dataclass
@@ -163,8 +164,23 @@ def frame_stats(gray: np.ndarray, config: DetectConfig | None = None, step: int 
     sub = gray[::step, ::step].ravel()
     if sub.size == 0:
         sub = gray.ravel()
-    bg = float(np.median(sub))
-    mad = float(np.median(np.abs(sub.astype(np.float32) - bg)))
+    if sub.dtype in (np.uint8, np.uint16):
+        # exact medians from a histogram (a partition of the samples costs ~10x more)
+        hist = np.bincount(sub, minlength=1)
+        cum = np.cumsum(hist)
+        n = int(cum[-1])
+        lo = int(np.searchsorted(cum, (n - 1) // 2, side="right"))
+        hi = int(np.searchsorted(cum, n // 2, side="right"))
+        bg = 0.5 * (lo + hi)
+        vals = np.arange(hist.size, dtype=np.float64)
+        dev = np.abs(vals - bg)
+        o = np.argsort(dev, kind="stable")
+        cd = np.cumsum(hist[o])
+        mad = 0.5 * (float(dev[o][int(np.searchsorted(cd, (n - 1) // 2, side="right"))]) +
+                     float(dev[o][int(np.searchsorted(cd, n // 2, side="right"))]))
+    else:
+        bg = float(np.median(sub))
+        mad = float(np.median(np.abs(sub.astype(np.float32) - bg)))
     # MAD of quantised data is coarse (an integer): refine with the standard deviation of the
     # samples near the background (clipped, so spots and bright regions do not count)
     lim = max(5.0 * 1.4826 * mad, 2.0 if np.issubdtype(gray.dtype, np.integer) else 0.0)
@@ -241,11 +257,17 @@ def detect(image: np.ndarray, windows=None, config: DetectConfig | None = None,
     if img.ndim not in (2, 3) or img.shape[0] == 0 or img.shape[1] == 0:
         raise ValueError(f"frame must be a non-empty (H, W) or (H, W, 3) array, got shape {img.shape}")
     rgb = img if (img.ndim == 3 and img.shape[2] >= 3) else None
-    gray = _WindowGray(img) if (rgb is not None and windows is not None) else _gray(img)
+    # RGB: the channel maximum only where it is read (windows, the statistics' subsample, the
+    # pre-scan's block maxima), never over the whole frame
+    gray = _WindowGray(img) if rgb is not None else _gray(img)
     H, W = gray.shape
     if windows is None:
-        st = stats or frame_stats(gray, cfg)
-        coarse = block_max(gray, cfg.cell)
+        if rgb is not None:
+            st = stats or frame_stats(_gray(img[::4, ::4]), cfg, step=1)
+            coarse = _gray(block_max(img[:, :, :3], cfg.cell))
+        else:
+            st = stats or frame_stats(gray, cfg)
+            coarse = block_max(gray, cfg.cell)
         hot = (coarse > st.threshold).astype(np.uint8)
         boxes = _coarse_boxes(hot, cfg.cell, W, H)
     else:
@@ -256,7 +278,11 @@ def detect(image: np.ndarray, windows=None, config: DetectConfig | None = None,
             st = stats
         boxes = np.array(_merge_boxes(boxes), dtype=int).reshape(-1, 4)
     rows = []
-    for b in boxes:
+    if windows is not None and cfg.mosaic_pad > 0 and len(boxes) > 1:
+        boxes_left = _detect_mosaic(gray, rgb, boxes, st, cfg, W, H, rows)
+    else:
+        boxes_left = boxes
+    for b in boxes_left:
         rows.extend(list(r) for r in _detect_window(gray, rgb, b, st, cfg, W, H))
     if cfg.fit_radius > 0:
         _batch_fit(gray, rows, cfg, W, H)
@@ -268,6 +294,49 @@ def detect(image: np.ndarray, windows=None, config: DetectConfig | None = None,
     blobs.info.update(threshold=st.threshold, background=st.background, noise=st.noise,
                       windows=int(len(boxes)))
     return blobs
+
+
+def _detect_mosaic(gray, rgb, boxes, st, cfg, W, H, rows) -> list:
+    """Tracking windows in one pass: every window grown by ``mosaic_pad`` real pixels (more than the
+    background opening and the re-centring reach), stacked into one tall mosaic, detected once (one set
+    of morphology and labelling calls instead of one per window); a spot counts only if its peak lies
+    in its own window's core.  Windows whose grown box leaves the frame are returned for the
+    per-window path.  The result equals the per-window detection up to the pedestal estimate."""
+    P = int(cfg.mosaic_pad)
+    g = np.stack([boxes[:, 0] - P, boxes[:, 1] - P, boxes[:, 2] + P, boxes[:, 3] + P], axis=1)
+    inside = (g[:, 0] >= 0) & (g[:, 1] >= 0) & (g[:, 2] <= W) & (g[:, 3] <= H)
+    if inside.sum() < 2:
+        return list(boxes)
+    gi = g[inside]
+    hs = gi[:, 3] - gi[:, 1]
+    ws = gi[:, 2] - gi[:, 0]
+    Wm = int(ws.max())
+    offs = np.concatenate([[0], np.cumsum(hs)])
+    src = rgb if rgb is not None else gray
+    mos = np.empty((int(offs[-1]), Wm) + src.shape[2:], dtype=src.dtype)
+    if Wm > ws.min():
+        mos[...] = np.asarray(st.background, dtype=np.float64).astype(src.dtype)
+    for (x0, y0, x1, y1), o, hh in zip(gi.tolist(), offs[:-1].tolist(), hs.tolist()):
+        mos[o:o + hh, : x1 - x0] = src[y0:y1, x0:x1]
+    if rgb is not None:
+        mrgb = mos
+        mgray = _gray(mos)
+    else:
+        mrgb, mgray = None, mos
+    Hm = mos.shape[0]
+    found = _detect_window(mgray, mrgb, (0, 0, Wm, Hm), st, cfg, Wm, Hm, depth=1)
+    for r in found:
+        mx, my = r[0], r[1]
+        t = int(np.searchsorted(offs, my, side="right") - 1)
+        t = min(max(t, 0), len(gi) - 1)
+        x0, y0, x1, y1 = gi[t]
+        u, v = x0 + mx, y0 + (my - offs[t])
+        iu, iv = int(round(u)), int(round(v))
+        if x0 + P <= iu < x1 - P and y0 + P <= iv < y1 - P:
+            rr = list(r)
+            rr[0], rr[1] = float(u), float(v)
+            rows.append(rr)
+    return list(boxes[~inside])
 
 
 def _coarse_boxes(hot: np.ndarray, cell: int, W: int, H: int) -> np.ndarray:

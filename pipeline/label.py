@@ -106,6 +106,19 @@ class Labelling:
         return np.flatnonzero(self.blob_of >= 0)
 
 
+def _positions(target: Target) -> np.ndarray:
+    """target.positions, cached on the target (the property builds a new array each call; the
+    per-frame path reads it several times).  Rebuilt if the emitters change."""
+    cache = target.__dict__.setdefault("_orthopose_label_cache", {})
+    hit = cache.get("positions")
+    key = (id(target.emitters), len(target.emitters))
+    if hit is None or hit[0] != key:
+        P = target.positions
+        P.setflags(write=False)
+        hit = cache["positions"] = (key, P)
+    return hit[1]
+
+
 # ------------------------------------------------------------------ codes
 
 def _norm_colour(c) -> np.ndarray:
@@ -188,7 +201,7 @@ def expected_visible(target: Target, R: np.ndarray, t: np.ndarray, camera: Camer
     missing only with a narrower one, so poses near a cone's edge are not judged on a coin toss."""
     R = np.asarray(R, float)
     t = np.asarray(t, float)
-    P = target.positions
+    P = _positions(target)
     Xc = np.einsum("...ij,nj->...ni", R, P) + t[..., None, :]
     vis = Xc[..., 2] > 1e-9
     C = -np.einsum("...ji,...j->...i", R, t)  # camera centre in the body frame
@@ -224,22 +237,32 @@ def expected_visible(target: Target, R: np.ndarray, t: np.ndarray, camera: Camer
 
 def associate(target: Target, camera: Camera, uv: np.ndarray, R, t, gate_px: float,
               comp: np.ndarray | None = None, frame_index: int | None = None,
-              cone_margin_deg: float = 10.0) -> np.ndarray:
+              cone_margin_deg: float = 10.0, pred_uv: np.ndarray | None = None,
+              visible: np.ndarray | None = None) -> np.ndarray:
     """blob_of (N,): for each emitter predicted visible at pose (R, t), the nearest blob within gate_px,
-    each blob used once (closest pairs first)."""
+    each blob used once (closest pairs first).  ``pred_uv`` (N, 2) and ``visible`` (N,), when the caller
+    has them for this pose already, save projecting again."""
     N = len(target)
     blob_of = np.full(N, -1)
     uv = np.asarray(uv, float).reshape(-1, 2)
     if len(uv) == 0:
         return blob_of
-    Xc = np.asarray(R) @ target.positions.T + np.asarray(t).reshape(3, 1)
-    pred = camera.project(Xc.T)
-    vis = expected_visible(target, R, t, None, frame_index, cone_margin_deg)
+    if pred_uv is None:
+        Xc = np.asarray(R) @ _positions(target).T + np.asarray(t).reshape(3, 1)
+        pred = camera.project(Xc.T)
+    else:
+        pred = pred_uv
+    vis = expected_visible(target, R, t, None, frame_index, cone_margin_deg) if visible is None else visible
     d = np.linalg.norm(pred[:, None, :] - uv[None, :, :], axis=-1)
     d[~vis] = np.inf
     if comp is not None:
         d[~comp.T] = np.inf
     d[~np.isfinite(d)] = np.inf
+    if len(uv) <= N and np.all(np.sum(d <= gate_px, axis=0) <= 1) and np.all(np.sum(d <= gate_px, axis=1) <= 1):
+        # every emitter has at most one blob in its gate and vice versa (the usual tracked frame)
+        e, b = np.nonzero(d <= gate_px)
+        blob_of[e] = b
+        return blob_of
     order = np.argsort(d, axis=None)
     used = np.zeros(len(uv), bool)
     for flat in order:

@@ -105,6 +105,7 @@ class Tracker:
         self.ambiguous = False
         self._has_codes = any(e.colour is not None or e.blink is not None for e in target.emitters)
         self._clock = time.process_time if self.cfg.clock == "cpu" else time.perf_counter
+        self._P = target.positions
 
     # ------------------------------------------------------------ prediction
     def predict(self, k: int):
@@ -136,14 +137,19 @@ class Tracker:
         if pred is not None:
             t0 = self._clock()
             Rp, tp = pred
-            Xc = self.target.positions @ Rp.T + tp
+            Xc = self._P @ Rp.T + tp
             uvp = self.camera.project(Xc)
-            vis = expected_visible(self.target, Rp, tp, self.camera, k, cfg.label.cone_margin_deg)
-            wins = windows_around(uvp[vis], cfg.window_px, image.shape)
+            vis = expected_visible(self.target, Rp, tp, None, k, cfg.label.cone_margin_deg)
+            inimg = vis & (uvp[:, 0] >= -0.5) & (uvp[:, 0] <= self.camera.width - 0.5) & \
+                (uvp[:, 1] >= -0.5) & (uvp[:, 1] <= self.camera.height - 0.5)
+            wins = windows_around(uvp[inimg], cfg.window_px, image.shape)
             blobs = detect(image, windows=wins, config=cfg.detect) if len(wins) else Blobs.empty()
             t1 = self._clock()
             comp = code_compatibility(self.target, blobs.colour, len(blobs), k, cfg.label.colour_tol)
-            blob_of = associate(self.target, self.camera, blobs.uv, Rp, tp, cfg.track_gate_px, comp, k)
+            if cfg.label.cone_margin_deg != 10.0:  # associate's own cone margin differs: recompute there
+                vis = None
+            blob_of = associate(self.target, self.camera, blobs.uv, Rp, tp, cfg.track_gate_px, comp, k,
+                                pred_uv=uvp, visible=vis)
             t2 = self._clock()
             t_det, t_lab = t1 - t0, t2 - t1
             if (blob_of >= 0).sum() >= cfg.label.min_inliers:
@@ -210,7 +216,7 @@ class Tracker:
         ang = np.degrees(np.arccos(np.clip((np.trace(Rp.T @ R) - 1) / 2, -1, 1)))
         if ang < self.cfg.basin_min_deg:  # already in the predicted basin
             return R, t
-        P = self.target.positions[m]
+        P = self._P[m]
         c1 = _gn_cost(P, b, R, t)
         R2, t2 = _gauss_newton_np(P, b, np.asarray(prior[0], float), np.asarray(prior[1], float))
         c2 = _gn_cost(P, b, R2, t2)
@@ -243,7 +249,7 @@ class Tracker:
             R, t = np.asarray(pr.R), np.asarray(pr.t)
             if prior is not None and cfg.gauss_newton and cfg.basin_ratio > 0:
                 R, t = self._prefer_prior_basin(b[m], m, R, t, prior)
-            uvp = self.camera.project(self.target.positions @ R.T + t)
+            uvp = self.camera.project(self._P @ R.T + t)
             err = np.full(N, np.nan)
             err[m] = np.linalg.norm(uvp[m] - blobs.uv[blob_of[m]], axis=1)
             worst = int(np.nanargmax(err))
