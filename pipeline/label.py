@@ -150,8 +150,29 @@ def code_compatibility(target: Target, colours: np.ndarray | None, n_blobs: int,
             E = _norm_colour(np.array([c if c is not None else (1, 1, 1) for c in ecol]))
             B = _norm_colour(colours)
             d = np.linalg.norm(B[:, None, :] - E[None, :, :], axis=-1)
-            comp &= (d <= colour_tol) | ~has[None, :]
+            comp &= (d <= colour_tol) | ~has[None, :] | _mixture_compatible(colours, ecol)
     return comp
+
+
+def _mixture_compatible(colours: np.ndarray, ecol: list) -> np.ndarray:
+    """(n, N) bool: blob colour = emitter colour + some white (a sun glint or the lit body merged into
+    the spot): the emitter's lit channels are all near the blob's maximum and its dark channels clearly
+    below them.  Emitters with a colour that is not a 0/1 channel pattern get False (distance test only)."""
+    c = np.maximum(np.asarray(colours, float).reshape(-1, 3), 0.0)
+    mx = c.max(axis=1, keepdims=True)
+    c = np.where(mx > 0, c / np.where(mx > 0, mx, 1), 1.0)
+    out = np.zeros((len(c), len(ecol)), bool)
+    for e, ce in enumerate(ecol):
+        if ce is None:
+            continue
+        ce = np.asarray(ce, float)
+        on = ce > 0.5
+        if not on.any() or np.any(np.abs(ce - np.round(ce)) > 0.05):
+            continue
+        lit = c[:, on].min(axis=1)
+        dark = c[:, ~on].max(axis=1) if (~on).any() else np.zeros(len(c))
+        out[:, e] = (lit >= 0.75) & (dark <= lit - 0.15)
+    return out
 
 
 def label_by_codes(comp: np.ndarray) -> np.ndarray | None:
