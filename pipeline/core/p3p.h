@@ -12,9 +12,11 @@
  * renormalised), |det[f1 f2 f3]| <= 1e-12 (identical, parallel or coplanar
  * bearings), coincident or collinear points, edge lengths <= 0.
  *
- * Every candidate is polished (Newton on the quartic, Gauss-Newton on the
- * three depths) and the pose is rebuilt from the three camera-frame points,
- * so no reordering of P1/P2 is needed (theta < 0 is fine, ch. IV.A).
+ * Every candidate is checked against the three distance equations and, where
+ * they miss by more than 1e-13 (relative; OP_GN_TOL in p3p.c, -DOP_GN_TOL=0
+ * polishes every one), polished by one Gauss-Newton step on the three depths;
+ * the pose is rebuilt from the three camera-frame points, so no reordering of
+ * P1/P2 is needed (theta < 0 is fine, ch. IV.A).
  */
 #ifndef OP_P3P_H
 #define OP_P3P_H
