@@ -108,6 +108,8 @@ def run_calibrate(args) -> int:
                         "--board chessboard:9x6:0.025")
     files = expand_images(args.images)
     out = args.out
+    if os.path.isdir(out):
+        raise UserError(f"--out {out} is a folder; give the camera file to write, e.g. {os.path.join(out, 'camera.yaml')}")
     out_dir = os.path.dirname(os.path.abspath(out))
     if not os.path.isdir(out_dir):
         raise UserError(f"folder of --out {out} does not exist")
