@@ -294,32 +294,61 @@ static int refit_apply(const refit_frame *restrict F, const double *restrict Ps,
     return 1;
 }
 
-/* Solve the 6x6 SPD system A x = y by Cholesky (A is overwritten).  Returns 0 if not SPD. */
-static int chol6(double A[36], const double y[6], double x[6])
+/* Solve the 6x6 SPD system A x = y by Cholesky, unrolled (A is read only below the diagonal).
+ * Returns 0 if not SPD. */
+static int chol6(const double A[36], const double y[6], double x[6])
 {
-    int i, j, k;
-    double s;
-    for (j = 0; j < 6; ++j) {
-        s = A[6 * j + j];
-        for (k = 0; k < j; ++k) s -= A[6 * j + k] * A[6 * j + k];
-        if (!(s > 0.0)) return 0;
-        A[6 * j + j] = sqrt(s);
-        for (i = j + 1; i < 6; ++i) {
-            s = A[6 * i + j];
-            for (k = 0; k < j; ++k) s -= A[6 * i + k] * A[6 * j + k];
-            A[6 * i + j] = s / A[6 * j + j];
-        }
-    }
-    for (i = 0; i < 6; ++i) {
-        s = y[i];
-        for (k = 0; k < i; ++k) s -= A[6 * i + k] * x[k];
-        x[i] = s / A[6 * i + i];
-    }
-    for (i = 5; i >= 0; --i) {
-        s = x[i];
-        for (k = i + 1; k < 6; ++k) s -= A[6 * k + i] * x[k];
-        x[i] = s / A[6 * i + i];
-    }
+    double l00, l10, l11, l20, l21, l22, l30, l31, l32, l33, l40, l41, l42, l43, l44, l50, l51, l52, l53, l54, l55, d, z0, z1, z2, z3, z4, z5;
+    d = A[0];
+    if (!(d > 0.0)) return 0;
+    l00 = sqrt(d);
+    d = 1.0 / l00;
+    l10 = (A[6]) * d;
+    l20 = (A[12]) * d;
+    l30 = (A[18]) * d;
+    l40 = (A[24]) * d;
+    l50 = (A[30]) * d;
+    d = A[7] - l10 * l10;
+    if (!(d > 0.0)) return 0;
+    l11 = sqrt(d);
+    d = 1.0 / l11;
+    l21 = (A[13] - l20 * l10) * d;
+    l31 = (A[19] - l30 * l10) * d;
+    l41 = (A[25] - l40 * l10) * d;
+    l51 = (A[31] - l50 * l10) * d;
+    d = A[14] - l20 * l20 - l21 * l21;
+    if (!(d > 0.0)) return 0;
+    l22 = sqrt(d);
+    d = 1.0 / l22;
+    l32 = (A[20] - l30 * l20 - l31 * l21) * d;
+    l42 = (A[26] - l40 * l20 - l41 * l21) * d;
+    l52 = (A[32] - l50 * l20 - l51 * l21) * d;
+    d = A[21] - l30 * l30 - l31 * l31 - l32 * l32;
+    if (!(d > 0.0)) return 0;
+    l33 = sqrt(d);
+    d = 1.0 / l33;
+    l43 = (A[27] - l40 * l30 - l41 * l31 - l42 * l32) * d;
+    l53 = (A[33] - l50 * l30 - l51 * l31 - l52 * l32) * d;
+    d = A[28] - l40 * l40 - l41 * l41 - l42 * l42 - l43 * l43;
+    if (!(d > 0.0)) return 0;
+    l44 = sqrt(d);
+    d = 1.0 / l44;
+    l54 = (A[34] - l50 * l40 - l51 * l41 - l52 * l42 - l53 * l43) * d;
+    d = A[35] - l50 * l50 - l51 * l51 - l52 * l52 - l53 * l53 - l54 * l54;
+    if (!(d > 0.0)) return 0;
+    l55 = sqrt(d);
+    z0 = (y[0]) / l00;
+    z1 = (y[1] - l10 * z0) / l11;
+    z2 = (y[2] - l20 * z0 - l21 * z1) / l22;
+    z3 = (y[3] - l30 * z0 - l31 * z1 - l32 * z2) / l33;
+    z4 = (y[4] - l40 * z0 - l41 * z1 - l42 * z2 - l43 * z3) / l44;
+    z5 = (y[5] - l50 * z0 - l51 * z1 - l52 * z2 - l53 * z3 - l54 * z4) / l55;
+    x[5] = (z5) / l55;
+    x[4] = (z4 - l54 * x[5]) / l44;
+    x[3] = (z3 - l43 * x[4] - l53 * x[5]) / l33;
+    x[2] = (z2 - l32 * x[3] - l42 * x[4] - l52 * x[5]) / l22;
+    x[1] = (z1 - l21 * x[2] - l31 * x[3] - l41 * x[4] - l51 * x[5]) / l11;
+    x[0] = (z0 - l10 * x[1] - l20 * x[2] - l30 * x[3] - l40 * x[4] - l50 * x[5]) / l00;
     return 1;
 }
 
@@ -341,52 +370,104 @@ static double gn_cost(const double *Ps, const double *bs, int ns, const double R
     return c;
 }
 
+/* Tangent frame of each bearing (u, v, b orthonormal).  The residual r = (b x X) / (b . X) lies in the
+ * plane of u and v, where its components are (v . X, -u . X) / (b . X): the same cost and the same
+ * Gauss-Newton step with 2 rows per point instead of 3. */
+static void tangent_frames(const double *bs, int ns, double *uv)
+{
+    int i, k;
+    for (i = 0; i < ns; ++i) {
+        const double *b = bs + 3 * i;
+        double *u = uv + 6 * i, *v = uv + 6 * i + 3, nu;
+        k = (fabs(b[0]) <= fabs(b[1]) && fabs(b[0]) <= fabs(b[2])) ? 0 : (fabs(b[1]) <= fabs(b[2]) ? 1 : 2);
+        u[0] = (k == 0) - b[k] * b[0];
+        u[1] = (k == 1) - b[k] * b[1];
+        u[2] = (k == 2) - b[k] * b[2];
+        nu = 1.0 / sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2]);
+        u[0] *= nu;
+        u[1] *= nu;
+        u[2] *= nu;
+        v[0] = b[1] * u[2] - b[2] * u[1];
+        v[1] = b[2] * u[0] - b[0] * u[2];
+        v[2] = b[0] * u[1] - b[1] * u[0];
+    }
+}
+
 static void gauss_newton(const double *Ps, const double *bs, int ns, double R[9], double t[3])
 {
     int it, i, r, c, k;
+    double uv[6 * OP_POSE_MAX_POINTS];
     double cost = gn_cost(Ps, bs, ns, R, t);
+    tangent_frames(bs, ns, uv);
     for (it = 0; it < OP_POSE_GN_MAX_ITER && isfinite(cost); ++it) {
-        double JtJ[36] = {0}, Jtr[6] = {0}, dx[6], Rn[9], tn[3], E[9];
-        double Y[3], X[3], z, res[3], D[9], J[18], th2, th, s, cc, w[3], newcost, step2;
+        double JtJ[36], Jtr[6] = {0, 0, 0, 0, 0, 0}, dx[6], Rn[9], tn[3], E[9];
+        double th2, th, s, cc, w[3], newcost, step2;
+        double h00 = 0, h01 = 0, h02 = 0, h03 = 0, h04 = 0, h05 = 0, h11 = 0, h12 = 0, h13 = 0, h14 = 0, h15 = 0;
+        double h22 = 0, h23 = 0, h24 = 0, h25 = 0, h33 = 0, h34 = 0, h35 = 0, h44 = 0, h45 = 0, h55 = 0;
         for (i = 0; i < ns; ++i) {
-            const double *b = bs + 3 * i;
-            xform(R, t, Ps + 3 * i, X);
-            for (r = 0; r < 3; ++r) Y[r] = X[r] - t[r];
-            z = b[0] * X[0] + b[1] * X[1] + b[2] * X[2];
-            res[0] = (b[1] * X[2] - b[2] * X[1]) / z;
-            res[1] = (b[2] * X[0] - b[0] * X[2]) / z;
-            res[2] = (b[0] * X[1] - b[1] * X[0]) / z;
-            /* D = d res / d X = ([b]x - res b^T) / z */
-            D[0] = -res[0] * b[0] / z;
-            D[1] = (-b[2] - res[0] * b[1]) / z;
-            D[2] = (b[1] - res[0] * b[2]) / z;
-            D[3] = (b[2] - res[1] * b[0]) / z;
-            D[4] = -res[1] * b[1] / z;
-            D[5] = (-b[0] - res[1] * b[2]) / z;
-            D[6] = (-b[1] - res[2] * b[0]) / z;
-            D[7] = (b[0] - res[2] * b[1]) / z;
-            D[8] = -res[2] * b[2] / z;
-            /* dX = w x Y + dt = -[Y]x w + dt:  J = [ -D [Y]x , D ] */
-            for (r = 0; r < 3; ++r) {
-                const double d0 = D[3 * r], d1 = D[3 * r + 1], d2 = D[3 * r + 2];
-                /* row r of D times [Y]x, [Y]x = [[0,-Y2,Y1],[Y2,0,-Y0],[-Y1,Y0,0]] */
-                J[6 * r + 0] = -(d1 * Y[2] - d2 * Y[1]);
-                J[6 * r + 1] = -(-d0 * Y[2] + d2 * Y[0]);
-                J[6 * r + 2] = -(d0 * Y[1] - d1 * Y[0]);
-                J[6 * r + 3] = d0;
-                J[6 * r + 4] = d1;
-                J[6 * r + 5] = d2;
-            }
-            for (r = 0; r < 6; ++r) {
-                for (c = 0; c <= r; ++c)
-                    JtJ[6 * r + c] += J[r] * J[c] + J[6 + r] * J[6 + c] + J[12 + r] * J[12 + c];
-                Jtr[r] += J[r] * res[0] + J[6 + r] * res[1] + J[12 + r] * res[2];
-            }
+            const double *b = bs + 3 * i, *u = uv + 6 * i, *v = uv + 6 * i + 3, *P = Ps + 3 * i;
+            const double Y0 = R[0] * P[0] + R[1] * P[1] + R[2] * P[2];
+            const double Y1 = R[3] * P[0] + R[4] * P[1] + R[5] * P[2];
+            const double Y2 = R[6] * P[0] + R[7] * P[1] + R[8] * P[2];
+            const double X0 = Y0 + t[0], X1 = Y1 + t[1], X2 = Y2 + t[2];
+            const double iz = 1.0 / (b[0] * X0 + b[1] * X1 + b[2] * X2);
+            const double e1 = (v[0] * X0 + v[1] * X1 + v[2] * X2) * iz;
+            const double e2 = -(u[0] * X0 + u[1] * X1 + u[2] * X2) * iz;
+            /* de/dX rows g = (v - e1 b) / z and (-u - e2 b) / z; dX = w x Y + dt: J row = [Y x g, g] */
+            const double g0 = (v[0] - e1 * b[0]) * iz, g1 = (v[1] - e1 * b[1]) * iz, g2 = (v[2] - e1 * b[2]) * iz;
+            const double k0 = (-u[0] - e2 * b[0]) * iz, k1 = (-u[1] - e2 * b[1]) * iz, k2 = (-u[2] - e2 * b[2]) * iz;
+            const double a0 = Y1 * g2 - Y2 * g1, a1 = Y2 * g0 - Y0 * g2, a2 = Y0 * g1 - Y1 * g0;
+            const double c0 = Y1 * k2 - Y2 * k1, c1 = Y2 * k0 - Y0 * k2, c2 = Y0 * k1 - Y1 * k0;
+            h00 += a0 * a0 + c0 * c0;
+            h01 += a0 * a1 + c0 * c1;
+            h02 += a0 * a2 + c0 * c2;
+            h03 += a0 * g0 + c0 * k0;
+            h04 += a0 * g1 + c0 * k1;
+            h05 += a0 * g2 + c0 * k2;
+            h11 += a1 * a1 + c1 * c1;
+            h12 += a1 * a2 + c1 * c2;
+            h13 += a1 * g0 + c1 * k0;
+            h14 += a1 * g1 + c1 * k1;
+            h15 += a1 * g2 + c1 * k2;
+            h22 += a2 * a2 + c2 * c2;
+            h23 += a2 * g0 + c2 * k0;
+            h24 += a2 * g1 + c2 * k1;
+            h25 += a2 * g2 + c2 * k2;
+            h33 += g0 * g0 + k0 * k0;
+            h34 += g0 * g1 + k0 * k1;
+            h35 += g0 * g2 + k0 * k2;
+            h44 += g1 * g1 + k1 * k1;
+            h45 += g1 * g2 + k1 * k2;
+            h55 += g2 * g2 + k2 * k2;
+            /* -J^T e */
+            Jtr[0] -= a0 * e1 + c0 * e2;
+            Jtr[1] -= a1 * e1 + c1 * e2;
+            Jtr[2] -= a2 * e1 + c2 * e2;
+            Jtr[3] -= g0 * e1 + k0 * e2;
+            Jtr[4] -= g1 * e1 + k1 * e2;
+            Jtr[5] -= g2 * e1 + k2 * e2;
         }
-        for (r = 0; r < 6; ++r) {
-            for (c = r + 1; c < 6; ++c) JtJ[6 * r + c] = JtJ[6 * c + r];
-            Jtr[r] = -Jtr[r];
-        }
+        JtJ[0] = h00;
+        JtJ[6] = JtJ[1] = h01;
+        JtJ[12] = JtJ[2] = h02;
+        JtJ[18] = JtJ[3] = h03;
+        JtJ[24] = JtJ[4] = h04;
+        JtJ[30] = JtJ[5] = h05;
+        JtJ[7] = h11;
+        JtJ[13] = JtJ[8] = h12;
+        JtJ[19] = JtJ[9] = h13;
+        JtJ[25] = JtJ[10] = h14;
+        JtJ[31] = JtJ[11] = h15;
+        JtJ[14] = h22;
+        JtJ[20] = JtJ[15] = h23;
+        JtJ[26] = JtJ[16] = h24;
+        JtJ[32] = JtJ[17] = h25;
+        JtJ[21] = h33;
+        JtJ[27] = JtJ[22] = h34;
+        JtJ[33] = JtJ[23] = h35;
+        JtJ[28] = h44;
+        JtJ[34] = JtJ[29] = h45;
+        JtJ[35] = h55;
         if (!chol6(JtJ, Jtr, dx)) break;
         /* R <- exp([w]x) R (Rodrigues), t <- t + dt */
         w[0] = dx[0];
