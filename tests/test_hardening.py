@@ -334,7 +334,8 @@ def c_smoke(san_build):
     """One sanitizer fuzz run: the checked-in corpus, then C_SMOKE_INPUTS generated inputs, violations counted."""
     corpus = sorted(os.path.join(CORPUS, "core", f) for f in os.listdir(os.path.join(CORPUS, "core")))
     r = subprocess.run([san_build["core_fuzz"], "--survey", str(C_SMOKE_INPUTS), str(C_SMOKE_SEED), *corpus],
-                       capture_output=True, text=True, env=SAN_ENV, timeout=900)
+                       capture_output=True, text=True, env=SAN_ENV, timeout=900,
+                       cwd=os.path.dirname(san_build["core_fuzz"]))  # a crash input lands there, not in the repo
     violations = {}
     for m in re.finditer(r"^VIOLATIONS (\d+) x (\w+): (.*?) \(first", r.stdout, re.M):
         violations[(m.group(2), m.group(3))] = int(m.group(1))
@@ -385,7 +386,8 @@ def test_core_libfuzzer_smoke(tmp_path):
     work = tmp_path / "corpus"
     work.mkdir()
     r = subprocess.run([exe, "-runs=20000", "-max_len=1672", "-seed=6", str(work), os.path.join(CORPUS, "core")],
-                       capture_output=True, text=True, env={**SAN_ENV, "OP_FUZZ_SURVEY": "1"}, timeout=600)
+                       capture_output=True, text=True, env={**SAN_ENV, "OP_FUZZ_SURVEY": "1"}, timeout=600,
+                       cwd=str(tmp_path))
     _no_sanitizer_report(r)
     assert r.returncode == 0 and "Done 20000 runs" in r.stderr, r.stderr[-3000:]
 
