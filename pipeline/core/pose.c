@@ -95,6 +95,7 @@ static double angle_of(double s, double z)
 {
     if (z > 0.0 && s < 0.1 * z) {
         const double x = s / z, x2 = x * x;
+        if (x2 < 1e-6) return x * (1.0 + x2 * (-1.0 / 3 + x2 * (1.0 / 5 - x2 / 7))); /* next term < 1e-19 x */
         return x * (1.0 + x2 * (-1.0 / 3 + x2 * (1.0 / 5 + x2 * (-1.0 / 7 + x2 * (1.0 / 9 + x2 * (-1.0 / 11 + x2 * (1.0 / 13 - x2 / 15)))))));
     }
     return atan2(s, z);
@@ -121,9 +122,9 @@ static int pick_candidate(const double *Pf, const int *oth, int no, const double
     int s, a, k, r, bs = -1;
     for (s = 0; s < ns; ++s) {
         const double *Rs = Rc + 9 * s, *ts = tc + 3 * s;
-        double X[3], sc = 0.0, chk = 0.0;
-        for (k = 0; k < 9; ++k) chk += Rs[k];
-        chk += ts[0] + ts[1] + ts[2];
+        double X[3], sc = 0.0;
+        const double chk = ((Rs[0] + Rs[1]) + (Rs[2] + Rs[3])) + ((Rs[4] + Rs[5]) + (Rs[6] + Rs[7])) +
+                           ((Rs[8] + ts[0]) + (ts[1] + ts[2]));
         if (!isfinite(chk)) continue; /* a finite sum means every entry is finite */
         for (a = 0; a < no && sc < best; ++a) {
             const int i = oth[a];
