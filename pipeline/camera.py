@@ -29,6 +29,8 @@ MAX_IMAGE_SIDE = 1 << 20
 #: most numbers a matrix field of a camera file may hold (checked before converting:
 #: a YAML alias bomb must not turn into a gigantic array)
 MAX_MATRIX_VALUES = 64
+#: most numbers any matrix in a camera file may hold (per-view errors of a long calibration)
+MAX_FILE_MATRIX_VALUES = 100_000
 
 
 def _count_leaves(value, limit: int, depth: int = 0) -> int:
@@ -212,7 +214,9 @@ class Camera:
             fs.write("distortion_model", self.model)
             for k, v in {**self.extra, **(extra or {})}.items():
                 if isinstance(v, (list, tuple, np.ndarray)):
-                    fs.write(k, np.asarray(v, dtype=float))
+                    arr = np.asarray(v, dtype=float)
+                    # a 1-D array would be written as !!opencv-nd-matrix; a column reads everywhere
+                    fs.write(k, arr.reshape(-1, 1) if arr.ndim == 1 else arr)
                 elif isinstance(v, (int, float, str)):
                     fs.write(k, v)
                 # nested mappings (ROS rectification/projection blocks) have no FileStorage form: dropped
@@ -310,13 +314,16 @@ def _parse_yaml_opencv_or_ros(text: str):
     def _matrix(loader, node):
         m = loader.construct_mapping(node, deep=True)
         try:
-            if _count_leaves(m["data"], MAX_MATRIX_VALUES) > MAX_MATRIX_VALUES:
+            if _count_leaves(m["data"], MAX_FILE_MATRIX_VALUES) > MAX_FILE_MATRIX_VALUES:
                 raise ValueError("too many values")
+            if "sizes" in m:  # !!opencv-nd-matrix: what FileStorage writes for 1-D arrays
+                return np.asarray(m["data"], dtype=float).reshape([int(v) for v in m["sizes"]])
             return np.asarray(m["data"], dtype=float).reshape(int(m["rows"]), int(m["cols"]))
         except (KeyError, TypeError, ValueError, OverflowError):
             raise yaml.YAMLError("malformed !!opencv-matrix (needs rows, cols, data)") from None
 
     _Loader.add_constructor("tag:yaml.org,2002:opencv-matrix", _matrix)
+    _Loader.add_constructor("tag:yaml.org,2002:opencv-nd-matrix", _matrix)
     _Loader.add_multi_constructor("!", lambda loader, suffix, node: loader.construct_mapping(node, deep=True)
                                   if isinstance(node, yaml.MappingNode) else loader.construct_scalar(node))
     return yaml.load(text, Loader=_Loader)

@@ -152,3 +152,27 @@ def test_camera_core_builds_standalone(tmp_path):
     r = subprocess.run([cc, "-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-O2", "-c", src,
                         "-o", str(tmp_path / "camera.o")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+def test_long_per_view_error_lists_round_trip(tmp_path):
+    cam = preset_camera("mv1280")
+    errs = np.linspace(0.1, 0.5, 150)  # more views than K and dist have numbers
+    cam.save(tmp_path / "c.yaml", extra={"per_view_reprojection_errors": errs})
+    back = load_camera(str(tmp_path / "c.yaml"))
+    np.testing.assert_array_equal(np.ravel(back.extra["per_view_reprojection_errors"]), errs)
+
+
+def test_reads_opencv_nd_matrix_entries(tmp_path):
+    import cv2
+
+    p = str(tmp_path / "nd.yaml")
+    fs = cv2.FileStorage(p, cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", 640)
+    fs.write("image_height", 480)
+    fs.write("camera_matrix", np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]))
+    fs.write("distortion_coefficients", np.zeros((1, 5)))
+    fs.write("per_view_reprojection_errors", np.array([0.1, 0.2, 0.3]))  # 1-D: opencv-nd-matrix
+    fs.release()
+    assert "opencv-nd-matrix" in open(p).read()
+    cam = load_camera(p)
+    np.testing.assert_array_equal(cam.extra["per_view_reprojection_errors"], [0.1, 0.2, 0.3])
