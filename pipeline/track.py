@@ -55,6 +55,8 @@ class TrackConfig:
     clock: str = "wall"  # stage times: "wall" (perf_counter) or "cpu" (process_time, immune to other load)
     basin_ratio: float = 1.0  # take the predicted pose's basin when its fit costs <= this x the other's
     basin_min_deg: float = 3.0  # ... checked only when the pose is this far from the prediction
+    planar_twin: bool = True  # coplanar labels: also refine from the planar-flip twin, keep the better fit
+    twin_ratio: float = 30.0  # ... when the twin's starting cost is within this factor of the pose's
 
 
 @dataclass
@@ -94,6 +96,79 @@ def _exp_so3(w):
     return cv2.Rodrigues(np.asarray(w, float).reshape(3, 1))[0]
 
 
+def _skew(v):
+    """(n, 3) -> (n, 3, 3) cross-product matrices."""
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return S
+
+
+def _cross(a, b):
+    """Row-wise cross product of (n, 3) arrays (np.cross costs ~10x more on a handful of rows)."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
+
+
+def _bearing_cost(P, b, R, t) -> float:
+    """Sum of squared r_i = (b_i x X_i) / (b_i . X_i), X_i = R P_i + t (the solver's Gauss-Newton cost)."""
+    X = P @ R.T + t
+    z = (b * X).sum(axis=1)
+    if np.any(z <= 0):
+        return float("inf")
+    r = _cross(b, X) / z[:, None]
+    return float((r * r).sum())
+
+
+def _gn_bearing(P, b, R, t, iters: int = 6):
+    """Gauss-Newton on the bearing cost of :func:`_bearing_cost`, all points at once (the solver's
+    per-point NumPy reference does the same in a loop); steps that raise the cost are refused."""
+    cost = _bearing_cost(P, b, R, t)
+    Bx = _skew(b)
+    n = len(P)
+    J = np.empty((n, 3, 6))
+    for _ in range(iters):
+        if not np.isfinite(cost):
+            break
+        Y = P @ R.T
+        X = Y + t
+        z = (b * X).sum(axis=1)
+        res = _cross(b, X) / z[:, None]
+        D = (Bx - res[:, :, None] * b[:, None, :]) / z[:, None, None]
+        J[:, :, :3] = -(D @ _skew(Y))
+        J[:, :, 3:] = D
+        Jf = J.reshape(-1, 6)
+        try:
+            dx = np.linalg.solve(Jf.T @ Jf, -(Jf.T @ res.ravel()))
+        except np.linalg.LinAlgError:
+            break
+        Rn = _exp_so3(dx[:3]) @ R
+        tn = t + dx[3:]
+        cn = _bearing_cost(P, b, Rn, tn)
+        if not cn <= cost * (1 + 1e-9):
+            break
+        small = cn >= cost * (1 - 1e-8)  # converged: the step no longer lowers the cost
+        R, t, cost = Rn, tn, cn
+        if small or float(dx @ dx) < 1e-20:
+            break
+    return R, t, cost
+
+
+def planar_twin(P, R, t, normal, p0):
+    """The other pose of a plane seen small (the planar flip): the body mirrored in its own plane (which
+    leaves its coplanar emitters in place) and the result mirrored in depth about the emitters' centroid
+    along the line of sight.  Under weak perspective both project the emitters identically; it is the
+    start the Gauss-Newton finish needs to reach the second basin (what IPPE's second solution gives)."""
+    c = (P @ R.T + t).mean(axis=0)
+    d = c / np.linalg.norm(c)
+    S = np.eye(3) - 2 * np.outer(d, d)
+    F = np.eye(3) - 2 * np.outer(normal, normal)
+    R2 = S @ R @ F
+    t2 = S @ R @ (2 * float(p0 @ normal) * normal) + S @ (t - c) + c
+    return R2, t2
+
+
 class Tracker:
     """Stateful per-frame pipeline for one camera and target."""
 
@@ -106,6 +181,7 @@ class Tracker:
         self._has_codes = any(e.colour is not None or e.blink is not None for e in target.emitters)
         self._clock = time.process_time if self.cfg.clock == "cpu" else time.perf_counter
         self._P = target.positions
+        self._planes: dict = {}
 
     # ------------------------------------------------------------ prediction
     def predict(self, k: int):
@@ -224,6 +300,36 @@ class Tracker:
             return R2, t2
         return R, t
 
+    def _plane_of(self, m):
+        """(normal, point) of the labelled emitters if they are coplanar (cached per label set), else None."""
+        key = m.tobytes()
+        if key not in self._planes:
+            P = self._P[m]
+            c = P.mean(axis=0)
+            _, sv, vt = np.linalg.svd(P - c)
+            scale = max(float(sv[0]), 1e-12)
+            self._planes[key] = (vt[-1], c) if len(P) >= 4 and sv[-1] <= 1e-6 * scale else None
+        return self._planes[key]
+
+    def _best_of_twin(self, b, m, R, t):
+        """Far out, coplanar emitters have two poses that fit about equally and P3P + Gauss-Newton may
+        finish in the worse one: refine from the planar twin too and keep the lower bearing cost.  The
+        twin is refined only when its starting cost is within ``twin_ratio`` of the pose's (near, the
+        twin fits far worse and is dismissed by one projection)."""
+        pl = self._plane_of(m)
+        if pl is None:
+            return R, t
+        P = self._P[m]
+        c1 = _bearing_cost(P, b, R, t)
+        R2, t2 = planar_twin(P, R, t, *pl)
+        c2 = _bearing_cost(P, b, R2, t2)
+        if not c2 <= self.cfg.twin_ratio * c1 + 1e-18:
+            return R, t
+        R2, t2, c2 = _gn_bearing(P, b, R2, t2)
+        if c2 < c1 * (1 - 1e-6):
+            return R2, t2
+        return R, t
+
     def _solve(self, blobs: Blobs, bear: np.ndarray, blob_of: np.ndarray, method: str, comp,
                prior=None) -> FrameResult:
         """estimate_pose on the labelled bearings, reprojection check, one outlier drop, and a final
@@ -249,6 +355,8 @@ class Tracker:
             R, t = np.asarray(pr.R), np.asarray(pr.t)
             if prior is not None and cfg.gauss_newton and cfg.basin_ratio > 0:
                 R, t = self._prefer_prior_basin(b[m], m, R, t, prior)
+            if cfg.gauss_newton and cfg.planar_twin:
+                R, t = self._best_of_twin(b[m], m, R, t)
             uvp = self.camera.project(self._P @ R.T + t)
             err = np.full(N, np.nan)
             err[m] = np.linalg.norm(uvp[m] - blobs.uv[blob_of[m]], axis=1)

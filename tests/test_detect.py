@@ -141,3 +141,41 @@ def test_block_max_is_exact_and_stats_are_robust():
     flat = np.clip(rng.normal(20, 3, (200, 200)), 0, 255).astype(np.uint8)
     st = frame_stats(flat)
     assert abs(st.background - 20) <= 1 and 2.0 < st.noise < 4.0
+
+
+@pytest.mark.parametrize("colour", [False, True])
+def test_tracking_mosaic_equals_per_window_detection(colour):
+    """Tracking windows detected in one mosaic pass give the per-window detector's blobs (pixels padded
+    around every window are real pixels, so only the pedestal estimate may differ)."""
+    rng = np.random.default_rng(7)
+    uv = np.column_stack([rng.uniform(30, 600, 6), rng.uniform(30, 450, 6)])
+    uv[1] = uv[0] + (5.0, 1.5)  # two windows that overlap (merged into one box)
+    cols = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 1), (1, 0, 0), (0, 1, 0)] if colour else None
+    img = spot_image((480, 640), uv, rng.uniform(80, 160, 6), seed=8, colours=cols)
+    wins = windows_around(uv + 0.7, 8, img.shape)
+    one = detect(img, windows=wins)
+    each = detect(img, windows=wins, config=DetectConfig(mosaic_pad=0))
+    assert len(one) == len(each) == 6
+    o = np.argsort(one.uv[:, 0])
+    e = np.argsort(each.uv[:, 0])
+    assert np.abs(one.uv[o] - each.uv[e]).max() < 1e-3
+    assert match(one.uv, uv).max() < 0.2
+    if colour:
+        assert np.abs(one.colour[o] - each.colour[e]).max() < 0.05
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_histogram_frame_statistics_equal_numpy_medians(dtype):
+    """frame_stats takes integer medians from a histogram: same background and noise as np.median."""
+    rng = np.random.default_rng(3)
+    for hi, n in ((3, 5), (30, 1001), (200, 4000), (40, 20000)):
+        g = rng.integers(0, hi, (1, n)).astype(dtype)
+        s = frame_stats(g, step=1)
+        sub = g.ravel().astype(np.float64)
+        bg = np.median(sub)
+        mad = np.median(np.abs(sub - bg))
+        lim = max(5 * 1.4826 * mad, 2.0)
+        near = sub[np.abs(sub - bg) <= lim]
+        noise = np.std(near) if near.size > 10 else 1.4826 * mad
+        assert s.background == bg
+        assert s.noise == pytest.approx(noise, rel=1e-5, abs=1e-6)

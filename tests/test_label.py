@@ -147,3 +147,21 @@ def test_too_few_blobs_gives_no_labels():
     uv = np.array([[100.0, 100.0], [120.0, 100.0]])
     lab = search(target, cam, uv, cam.bearings(uv))
     assert not lab.ok and np.all(lab.blob_of == -1)
+
+
+def test_colour_plus_white_stays_compatible_with_its_emitter():
+    """A glint or the lit body merged into a spot adds white: the blob must still fit its emitter's colour
+    (and only emitters whose lit channels it covers)."""
+    ems = [Emitter(f"E{n}", p, colour=c) for n, (p, c) in enumerate(zip(
+        [[0, 0, 0], [0.1, 0, 0], [0.1, 0.2, 0], [0, 0.2, 0]],
+        [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 1)]))]
+    target = Target("rgbw", ems)
+    cols = np.array([(0.46, 1.0, 0.46),  # green + white
+                     (1.0, 0.6, 0.6),  # red + white
+                     (0.98, 1.0, 0.95),  # white
+                     (0.1, 0.1, 1.0)])  # blue
+    comp = code_compatibility(target, cols, 4, colour_tol=0.5)
+    assert comp[0, :3].tolist() == [False, True, False]  # (white too, by the colour distance alone)
+    assert comp[1, :3].tolist() == [True, False, False]
+    assert comp[2].tolist() == [False, False, False, True]
+    assert comp[3].tolist() == [False, False, True, False]

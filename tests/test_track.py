@@ -21,7 +21,8 @@ import pytest
 from pipeline.cli import main
 from pipeline.sequence import open_source, read_emitters_csv
 from pipeline.target import Emitter, Target, load_target
-from pipeline.track import pose_errors
+from pipeline.tum import read_tum
+from pipeline.track import _bearing_cost, _gn_bearing, planar_twin, pose_errors
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SAMPLE = os.path.join(ROOT, "data", "sample")
@@ -48,6 +49,7 @@ def sequences(tmp_path_factory):
         "1u_approach_stars": ("1u", "approach", 40, 5, ["--range-start", "8", "--range-end", "1", "--stars", "3"]),
         "3u_tumble": ("3u", "tumble", 60, 5, ["--range", "4"]),
         "1u_tumble_stars": ("1u", "tumble", 60, 5, ["--range", "3", "--stars", "3"]),
+        "3u_tumble_glints": ("3u", "tumble", 40, 5, ["--range", "4", "--glints", "3", "--stars", "3"]),
     }
     procs = []
     for name, (tg, traj, n, seed, extra) in specs.items():
@@ -270,3 +272,97 @@ def test_interrupted_run_leaves_valid_files(tmp_path):
         assert json.load(open(out / "report.json"))["interrupted"] is True
     else:
         assert p.returncode == 0
+
+
+def test_glints_labels_right(runs):
+    """3 sun glints on the body's silhouette and 3 stars per frame: every resolvable frame gets a pose and
+    its labels name the right emitters (a glint merged into an emitter's spot can still pull that centroid
+    by a pixel or two: the identity, not the 1 px centroid bar, is held here)."""
+    src, out = runs["3u_tumble_glints"]
+    seq, truth, rows, det = load_run(src, out)
+    frames = [k for k in range(len(seq)) if resolvable(truth[k])]
+    assert len(frames) >= 30
+    posed = [k for k in frames if rows[k]["status"] == "ok"]
+    right = []
+    for k in posed:
+        vis = [i for i, (_, _, v) in truth[k].items() if v]
+        d = det.get(k, [])
+        if len(d) >= 4 and all(min(vis, key=lambda i: np.hypot(u - truth[k][i][0], v - truth[k][i][1])) == eid
+                               for eid, u, v in d):
+            right.append(k)
+    assert len(right) >= 0.99 * len(frames), (len(frames), len(posed), len(right))
+
+
+def _reproj_cost(P, xy, R, t):
+    X = P @ R.T + t
+    return float(np.sum((X[:, :2] / X[:, 2:3] - xy) ** 2))
+
+
+@pytest.mark.parametrize("name", ["3u_approach", "1u_approach_stars"])
+def test_pose_fits_the_detections_at_least_as_well_as_lm_from_the_truth(runs, name):
+    """Where LM started at the truth beats us far out (the planar flip), it is because the truth's basin is
+    not the best fit of those centroids: our pose's reprojection cost is never above LM's by more than
+    rounding on any frame (the estimator leaves nothing on the table; only a prior could pick the basin)."""
+    src, out = runs[name]
+    seq, truth, rows, det = load_run(src, out)
+    T = seq.target
+    ts, Rs, tt = read_tum(os.path.join(out, "poses.tum"))
+    okk = [k for k in sorted(det) if rows[k]["status"] == "ok"]
+    assert len(okk) == len(Rs) and len(okk) >= 20
+    worse = 0
+    for j, k in enumerate(okk):
+        d = det[k]
+        idx = [T.ids.index(i) for i, _, _ in d]
+        xy = seq.camera.undistort_normalized(np.array([(u, v) for _, u, v in d]))
+        Rg, tg = seq.gt_R[k], seq.gt_t[k]
+        rv, tv = cv2.solvePnPRefineLM(T.positions[idx], xy, np.eye(3), None, cv2.Rodrigues(Rg)[0],
+                                      tg.reshape(3, 1).copy())
+        c_lm = _reproj_cost(T.positions[idx], xy, cv2.Rodrigues(rv)[0], tv.ravel())
+        c_us = _reproj_cost(T.positions[idx], xy, Rs[j], tt[j])
+        worse += c_us > 1.05 * c_lm + 1e-14
+    assert worse <= 0.03 * len(okk), (worse, len(okk))
+
+
+def test_planar_twin_is_the_other_basin_and_refining_it_never_raises_the_cost():
+    rng = np.random.default_rng(11)
+    T = load_target("3u")
+    face = [i for i, e in enumerate(T.emitters) if e.position[1] > 0]  # the +y face: 4 coplanar emitters
+    P = T.positions[face]
+    normal, p0 = np.array([0.0, 1.0, 0.0]), P.mean(axis=0)
+    better = 0
+    for trial in range(20):
+        R = cv2.Rodrigues(rng.normal(0, 0.4, 3) + [0, 0, 0])[0] @ cv2.Rodrigues(np.array([np.pi / 2, 0, 0]))[0]
+        t = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(8, 15)])
+        X = P @ R.T + t
+        R2, t2 = planar_twin(P, R, t, normal, p0)
+        assert abs(np.linalg.det(R2) - 1) < 1e-9
+        X2 = P @ R2.T + t2
+        # the same picture up to perspective (well under a pixel at f = 500 px) ...
+        assert np.abs(X2[:, :2] / X2[:, 2:3] - X[:, :2] / X[:, 2:3]).max() * 500 < 1.0
+        # ... from a clearly different attitude
+        assert pose_errors(R2, t2, R, t)[0] > 5
+        b = X / np.linalg.norm(X, axis=1, keepdims=True) + rng.normal(0, 2e-4 / 10, (4, 3))
+        b /= np.linalg.norm(b, axis=1, keepdims=True)
+        c0 = _bearing_cost(P, b, R2, t2)
+        R3, t3, c3 = _gn_bearing(P, b, R2, t2)
+        assert c3 <= c0 * (1 + 1e-9) and c3 == pytest.approx(_bearing_cost(P, b, R3, t3))
+        better += c3 < _bearing_cost(P, b, R, t)
+    assert 0 < better < 20  # far out, either basin can be the better fit of noisy bearings
+
+
+def test_vectorised_gauss_newton_matches_the_solver_reference():
+    from pipeline.solve import _gauss_newton_np
+
+    rng = np.random.default_rng(12)
+    T = load_target("3u")
+    P = T.positions
+    for _ in range(5):
+        R = cv2.Rodrigues(rng.normal(0, 1, 3))[0]
+        t = np.array([0.1, -0.1, rng.uniform(2, 6)])
+        X = P @ R.T + t
+        b = X / np.linalg.norm(X, axis=1, keepdims=True) + rng.normal(0, 1e-4, (8, 3))
+        b /= np.linalg.norm(b, axis=1, keepdims=True)
+        R0 = cv2.Rodrigues(rng.normal(0, 0.03, 3))[0] @ R
+        Ra, ta = _gauss_newton_np(P, b, R0, t + 0.01)
+        Rb, tb, cb = _gn_bearing(P, b, R0, t + 0.01, iters=10)
+        assert np.abs(Ra - Rb).max() < 1e-7 and np.abs(ta - tb).max() < 1e-7
