@@ -409,7 +409,11 @@ def _expm_so3(w):
 
 
 def _gauss_newton_np(P, b, R, t):
-    """Gauss-Newton on r_i = (b_i x X_i) / (b_i . X_i), X_i = R P_i + t; R <- exp([w]x) R, t <- t + dt."""
+    """Gauss-Newton on r_i = (b_i x X_i) / (b_i . X_i), X_i = R P_i + t; R <- exp([w]x) R, t <- t + dt.
+
+    r_i lies in the plane normal to b_i; the C core writes it in a tangent frame (u_i, v_i) of that plane,
+    two rows per point instead of three: the same cost, normal equations and steps up to rounding.
+    """
     cost = _gn_cost(P, b, R, t)
     for _ in range(GN_MAX_ITER):
         if not np.isfinite(cost):

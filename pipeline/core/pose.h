@@ -30,7 +30,8 @@
  *     pass only the placed-point moments, one 3x3 CRP solve and the refit's
  *     right-hand side;
  *  6. optional (OP_POSE_GAUSS_NEWTON): Gauss-Newton on the tangent-plane bearing
- *     error r_i = (b_i x X_i) / (b_i . X_i) over every seen emitter (ch. V.H's
+ *     error r_i = (b_i x X_i) / (b_i . X_i) over every seen emitter (2 rows per point in
+ *     a tangent frame of b_i, where r_i lies; normal equations by an unrolled Cholesky) (ch. V.H's
  *     optimal estimate), at most OP_POSE_GN_MAX_ITER steps, a step kept unless it
  *     raises the cost beyond rounding, stopped when the step is negligible;
  *  7. residuals: angle between b_i and R P_i + t per seen emitter, and their RMS.
