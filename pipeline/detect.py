@@ -353,6 +353,12 @@ def _coarse_boxes(hot: np.ndarray, cell: int, W: int, H: int) -> np.ndarray:
     return np.array(_merge_boxes(boxes), dtype=int).reshape(-1, 4)
 
 
+def _hist_median(hist) -> float:
+    cum = np.cumsum(hist)
+    n = int(cum[-1])
+    return 0.5 * (int(np.searchsorted(cum, (n - 1) // 2, side="right")) + int(np.searchsorted(cum, n // 2, side="right")))
+
+
 def _window_stats(gray, boxes, cfg) -> FrameStats:
     fs = _full_scale(gray)
     if len(boxes) == 0:
@@ -361,9 +367,21 @@ def _window_stats(gray, boxes, cfg) -> FrameStats:
     for x0, y0, x1, y1 in boxes:
         w = gray[y0:y1, x0:x1]
         ring.append(w[0]), ring.append(w[-1]), ring.append(w[:, 0]), ring.append(w[:, -1])
-    r = np.concatenate(ring).astype(np.float32)
-    bg = float(np.median(r))
-    noise = 1.4826 * float(np.median(np.abs(r - bg)))
+    r = np.concatenate(ring)
+    if r.dtype in (np.uint8, np.uint16):  # exact medians from a histogram
+        hist = np.bincount(r.ravel())
+        bg = _hist_median(hist)
+        dev = np.abs(np.arange(hist.size) - bg)
+        o = np.argsort(dev, kind="stable")
+        cd = np.cumsum(hist[o])
+        n = int(cd[-1])
+        mad = 0.5 * (float(dev[o][int(np.searchsorted(cd, (n - 1) // 2, side="right"))]) +
+                     float(dev[o][int(np.searchsorted(cd, n // 2, side="right"))]))
+        noise = 1.4826 * mad
+    else:
+        r = r.astype(np.float32)
+        bg = float(np.median(r))
+        noise = 1.4826 * float(np.median(np.abs(r - bg)))
     return FrameStats(bg, noise, bg + max(cfg.k_sigma * noise, cfg.min_contrast * fs), fs)
 
 

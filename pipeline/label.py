@@ -161,18 +161,13 @@ def _mixture_compatible(colours: np.ndarray, ecol: list) -> np.ndarray:
     c = np.maximum(np.asarray(colours, float).reshape(-1, 3), 0.0)
     mx = c.max(axis=1, keepdims=True)
     c = np.where(mx > 0, c / np.where(mx > 0, mx, 1), 1.0)
-    out = np.zeros((len(c), len(ecol)), bool)
-    for e, ce in enumerate(ecol):
-        if ce is None:
-            continue
-        ce = np.asarray(ce, float)
-        on = ce > 0.5
-        if not on.any() or np.any(np.abs(ce - np.round(ce)) > 0.05):
-            continue
-        lit = c[:, on].min(axis=1)
-        dark = c[:, ~on].max(axis=1) if (~on).any() else np.zeros(len(c))
-        out[:, e] = (lit >= 0.75) & (dark <= lit - 0.15)
-    return out
+    E = np.array([ce if ce is not None else (0.5, 0.5, 0.5) for ce in ecol], float).reshape(-1, 3)
+    usable = np.all((np.abs(E) < 0.05) | (np.abs(E - 1) < 0.05), axis=1) & (E > 0.5).any(axis=1)
+    on = E > 0.5  # (N, 3)
+    cc = c[:, None, :]
+    lit = np.where(on[None], cc, np.inf).min(axis=2)
+    dark = np.where(on[None], -np.inf, cc).max(axis=2)
+    return (lit >= 0.75) & (dark <= lit - 0.15) & usable[None, :]
 
 
 def label_by_codes(comp: np.ndarray) -> np.ndarray | None:

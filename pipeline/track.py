@@ -56,7 +56,8 @@ class TrackConfig:
     basin_ratio: float = 1.0  # take the predicted pose's basin when its fit costs <= this x the other's
     basin_min_deg: float = 3.0  # ... checked only when the pose is this far from the prediction
     planar_twin: bool = True  # coplanar labels: also refine from the planar-flip twin, keep the better fit
-    twin_ratio: float = 30.0  # ... when the twin's starting cost is within this factor of the pose's
+    track_centroid_iterations: int = 1  # windowed centroid passes while tracking (the spot fit follows)
+    twin_ratio: float = 10.0  # ... when the twin's starting cost is within this factor of the pose's
 
 
 @dataclass
@@ -182,6 +183,10 @@ class Tracker:
         self._clock = time.process_time if self.cfg.clock == "cpu" else time.perf_counter
         self._P = target.positions
         self._planes: dict = {}
+        from dataclasses import replace
+
+        self._track_detect = replace(self.cfg.detect, centroid_iterations=min(
+            self.cfg.detect.centroid_iterations, max(1, self.cfg.track_centroid_iterations)))
 
     # ------------------------------------------------------------ prediction
     def predict(self, k: int):
@@ -219,7 +224,7 @@ class Tracker:
             inimg = vis & (uvp[:, 0] >= -0.5) & (uvp[:, 0] <= self.camera.width - 0.5) & \
                 (uvp[:, 1] >= -0.5) & (uvp[:, 1] <= self.camera.height - 0.5)
             wins = windows_around(uvp[inimg], cfg.window_px, image.shape)
-            blobs = detect(image, windows=wins, config=cfg.detect) if len(wins) else Blobs.empty()
+            blobs = detect(image, windows=wins, config=self._track_detect) if len(wins) else Blobs.empty()
             t1 = self._clock()
             comp = code_compatibility(self.target, blobs.colour, len(blobs), k, cfg.label.colour_tol)
             if cfg.label.cone_margin_deg != 10.0:  # associate's own cone margin differs: recompute there
