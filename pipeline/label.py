@@ -209,6 +209,22 @@ def _cones(target: Target, margin_deg: float):
     return cache[key]
 
 
+def _vertex_signs(target: Target):
+    """(N, 3) signs of the emitters' coordinates when every emitter is a vertex of the body box (cached),
+    else None."""
+    cache = target.__dict__.setdefault("_orthopose_label_cache", {})
+    key = ("vertex_signs", id(target.emitters), len(target.emitters))
+    if key not in cache:
+        out = None
+        if target.box is not None and np.all(np.asarray(target.box) > 0):
+            P = _positions(target)
+            h = np.asarray(target.box, float) / 2
+            if np.allclose(np.abs(P), h[None, :], rtol=0, atol=1e-9):
+                out = np.sign(P)
+        cache[key] = out
+    return cache[key]
+
+
 def expected_visible(target: Target, R: np.ndarray, t: np.ndarray, camera: Camera | None = None,
                      frame_index: int | None = None, cone_margin_deg: float = 0.0) -> np.ndarray:
     """(..., N) bool: emitter in front of the camera, inside its emission cone, not hidden by the body box,
@@ -227,7 +243,14 @@ def expected_visible(target: Target, R: np.ndarray, t: np.ndarray, camera: Camer
     nrm, cosh = _cones(target, cone_margin_deg)
     if nrm is not None:
         vis &= (np.einsum("...nk,nk->...n", d, nrm) >= cosh)
-    if target.box is not None and np.all(target.box > 0):
+    vsign = _vertex_signs(target)
+    if vsign is not None:
+        # every emitter sits on a box vertex: it is hidden exactly when the line of sight points into the
+        # box's corner (towards the inside of all three faces meeting there), i.e. the camera is not
+        # beyond any of those faces.  Same answer as the segment test below, a fraction of its cost.
+        h = np.asarray(target.box, float) / 2
+        vis &= np.any(C[..., None, :] * vsign > h, axis=-1)
+    elif target.box is not None and np.all(target.box > 0):
         h = np.asarray(target.box) / 2
         # segment from the emitter (nudged 1 mm towards the camera) to the camera: does it cross the box?
         start = P + d * 1e-3

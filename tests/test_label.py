@@ -165,3 +165,21 @@ def test_colour_plus_white_stays_compatible_with_its_emitter():
     assert comp[1, :3].tolist() == [True, False, False]
     assert comp[2].tolist() == [False, False, False, True]
     assert comp[3].tolist() == [False, False, True, False]
+
+
+@pytest.mark.parametrize("name", ["1u", "3u"])
+def test_vertex_visibility_shortcut_equals_the_segment_test(name):
+    """Emitters on box vertices use a corner test for self-occlusion; it must agree with the general
+    segment-against-box test on random poses."""
+    import cv2
+    import pipeline.label as L
+
+    rng = np.random.default_rng(5)
+    T = coloured(name)
+    Rs = np.array([cv2.Rodrigues(rng.normal(0, 2, 3))[0] for _ in range(3000)])
+    ts = np.c_[rng.normal(0, 0.3, (3000, 2)), rng.uniform(0.3, 10, 3000)]
+    assert L._vertex_signs(T) is not None
+    fast = expected_visible(T, Rs, ts, None, None, 10.0)
+    T.__dict__["_orthopose_label_cache"][("vertex_signs", id(T.emitters), len(T.emitters))] = None
+    slow = expected_visible(T, Rs, ts, None, None, 10.0)
+    assert 0.2 < fast.mean() < 0.8 and np.array_equal(fast, slow)
