@@ -226,32 +226,47 @@ def _vertex_signs(target: Target):
 
 
 def expected_visible(target: Target, R: np.ndarray, t: np.ndarray, camera: Camera | None = None,
-                     frame_index: int | None = None, cone_margin_deg: float = 0.0) -> np.ndarray:
+                     frame_index: int | None = None, cone_margin_deg: float = 0.0,
+                     also_margin_deg: float | None = None):
     """(..., N) bool: emitter in front of the camera, inside its emission cone, not hidden by the body box,
     lit (blink) and, with a camera, inside the image.  ``cone_margin_deg`` widens (> 0) or narrows (< 0)
     every emission cone: the search lets an emitter explain a blob with a wider cone and counts it as
-    missing only with a narrower one, so poses near a cone's edge are not judged on a coin toss."""
+    missing only with a narrower one, so poses near a cone's edge are not judged on a coin toss.
+    With ``also_margin_deg``, returns the pair (visible with cone_margin_deg, visible with also_margin_deg)
+    from one pass over the poses."""
     R = np.asarray(R, float)
     t = np.asarray(t, float)
     P = _positions(target)
-    Xc = np.einsum("...ij,nj->...ni", R, P) + t[..., None, :]
-    vis = Xc[..., 2] > 1e-9
+    if camera is not None:
+        Xc = np.einsum("...ij,nj->...ni", R, P) + t[..., None, :]
+        vis = Xc[..., 2] > 1e-9
+    else:
+        vis = (np.einsum("...j,nj->...n", R[..., 2, :], P) + t[..., 2:3]) > 1e-9
     C = -np.einsum("...ji,...j->...i", R, t)  # camera centre in the body frame
     to_cam = C[..., None, :] - P  # (..., N, 3)
-    dist = np.linalg.norm(to_cam, axis=-1)
-    d = to_cam / np.maximum(dist, 1e-12)[..., None]
     nrm, cosh = _cones(target, cone_margin_deg)
+    vis2 = None
     if nrm is not None:
-        vis &= (np.einsum("...nk,nk->...n", d, nrm) >= cosh)
+        dist = np.sqrt(np.einsum("...k,...k->...", to_cam, to_cam))
+        cosang = np.einsum("...nk,nk->...n", to_cam, nrm) / np.maximum(dist, 1e-12)
+        if also_margin_deg is not None:
+            vis2 = vis & (cosang >= _cones(target, also_margin_deg)[1])
+        vis &= (cosang >= cosh)
+    elif also_margin_deg is not None:
+        vis2 = vis.copy()
     vsign = _vertex_signs(target)
     if vsign is not None:
         # every emitter sits on a box vertex: it is hidden exactly when the line of sight points into the
         # box's corner (towards the inside of all three faces meeting there), i.e. the camera is not
         # beyond any of those faces.  Same answer as the segment test below, a fraction of its cost.
         h = np.asarray(target.box, float) / 2
-        vis &= np.any(C[..., None, :] * vsign > h, axis=-1)
+        hid = ~np.any(C[..., None, :] * vsign > h, axis=-1)
+        vis &= ~hid
+        if vis2 is not None:
+            vis2 &= ~hid
     elif target.box is not None and np.all(target.box > 0):
         h = np.asarray(target.box) / 2
+        d = to_cam / np.maximum(np.linalg.norm(to_cam, axis=-1), 1e-12)[..., None]
         # segment from the emitter (nudged 1 mm towards the camera) to the camera: does it cross the box?
         start = P + d * 1e-3
         seg = C[..., None, :] - start
@@ -264,11 +279,20 @@ def expected_visible(target: Target, R: np.ndarray, t: np.ndarray, camera: Camer
         inside0 = np.all(np.abs(start) < h, axis=-1)
         hit = ((tmax >= np.maximum(tmin, 0)) & (tmin <= 1)) | inside0
         vis &= ~hit
-    vis &= blink_on(target, frame_index)
+        if vis2 is not None:
+            vis2 &= ~hit
+    on = blink_on(target, frame_index)
+    vis &= on
     if camera is not None:
         uv = camera.project(Xc)
-        vis &= (uv[..., 0] >= -0.5) & (uv[..., 0] <= camera.width - 0.5) & \
-               (uv[..., 1] >= -0.5) & (uv[..., 1] <= camera.height - 0.5)
+        inimg = (uv[..., 0] >= -0.5) & (uv[..., 0] <= camera.width - 0.5) & \
+            (uv[..., 1] >= -0.5) & (uv[..., 1] <= camera.height - 0.5)
+        vis &= inimg
+        if vis2 is not None:
+            vis2 &= inimg
+    if vis2 is not None:
+        vis2 &= on
+        return vis, vis2
     return vis
 
 
@@ -559,10 +583,11 @@ def _search_stage(target, camera, P, xy_all, bearings, comp, m, skip_below, gate
         jj = np.argmin(d2, axis=2)
         j[c0:c0 + 4096] = jj
         dmin[c0:c0 + 4096] = np.take_along_axis(d2, jj[..., None], axis=2)[..., 0]
-    vis = expected_visible(target, Rh, th, None, frame_index, cfg.cone_margin_deg)
+    vis, vis_narrow = expected_visible(target, Rh, th, None, frame_index, cfg.cone_margin_deg,
+                                       also_margin_deg=-cfg.cone_margin_deg)
     # an emitter the hypothesis says is hidden (cone, body) cannot explain a blob
     matched = (dmin < gate * gate) & vis
-    vis = vis & expected_visible(target, Rh, th, None, frame_index, -cfg.cone_margin_deg)
+    vis = vis & vis_narrow
     tag = np.where(matched, j, -1 - np.arange(N)[None, :])
     srt = np.sort(tag, axis=1)
     dup = ((srt[:, 1:] == srt[:, :-1]) & (srt[:, 1:] >= 0)).sum(axis=1)
