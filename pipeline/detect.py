@@ -25,11 +25,18 @@ How it works (full-frame search on 1024x1024 in a few milliseconds of Python):
    centroid.  Spots near a window edge are re-measured in a window centred on them.
 
 When tracking, :func:`detect` takes ``windows`` (boxes around predicted positions, see
-:func:`windows_around`), skips steps 1-2 and takes the threshold from the windows' border pixels; for
-RGB frames the channel maximum is then computed inside the windows only.
+:func:`windows_around`), skips steps 1-2 and takes the threshold from the windows' border pixels.  The
+windows, each grown by ``mosaic_pad`` real pixels, are stacked into one small mosaic and step 3 runs
+once on it (one set of morphology and labelling calls per frame instead of one per window; a spot counts
+for the window whose core holds its peak).  RGB frames: the channel maximum is only ever computed where
+it is read (windows, the statistics' subsample, the pre-scan's block maxima), never over the frame.
+Integer frames take their medians from a histogram.
 
-Known limit: an emitter must outshine the sunlit body around it.  Where the lit face is about as
-bright as the spot (the renderer's default sun at 10-15 m), the face's corner is found instead.
+Known limit: an emitter must outshine the sunlit body around it.  With the renderer's default sun
+(``--sun-intensity 8``) the lit face reaches ~110 DN where the emitters peak at ~110-160 DN: the
+emitters on the face's corners are not separable from the face by brightness or shape (a red or blue
+emitter is no brighter than the face in the channel maximum) and 2-3 of 4 are found, so no pose.
+(Detecting on chroma would recover coloured emitters on a grey body, not white ones.)
 
 Pixels follow OpenCV: the centre of the top-left pixel is (0, 0).
 """

@@ -10,7 +10,14 @@ Per frame (:class:`Tracker`):
    predicted emitter (:func:`pipeline.label.associate`).
 3. **Solve** with :func:`pipeline.solve.estimate_pose` (``--gauss-newton`` adds
    the optimal finish) and **check**: every labelled emitter must reproject
-   within ``reject_px``; the worst one is dropped once if not.
+   within ``reject_px``; the worst one is dropped once if not.  When the
+   labelled emitters are coplanar (one face far away), the planar-flip twin of
+   the pose (:func:`planar_twin`, the weak-perspective second solution that
+   IPPE also returns) is refined too and the lower bearing cost wins; the
+   predicted pose's basin likewise (``_prefer_prior_basin``).  So the pose is
+   the best local fit of the detections on every frame: far out, where LM
+   started at the truth does better, the truth's basin is not the better fit
+   of those centroids (tests/test_track.py checks this frame by frame).
 4. **On loss** (fewer than 4 labels, no pose, failed check): full-frame
    detection, identity codes, geometric search (:func:`pipeline.label.search`),
    solve, check.  A frame that still has no trusted pose gets a status in
