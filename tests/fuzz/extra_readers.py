@@ -57,7 +57,10 @@ def gen_board(rng: random.Random, seeds):
         s = ":".join(parts)
         if op >= 0.8:
             s = rf.mutate_text(s, rng)
-    return s.encode("utf-8", "surrogateescape")
+    try:
+        return s.encode("utf-8", "surrogateescape")
+    except UnicodeEncodeError:  # a lone surrogate outside the escape range: write it raw
+        return s.encode("utf-8", "surrogatepass")
 
 
 # ------------------------------------------------------------------ images
