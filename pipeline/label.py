@@ -576,13 +576,20 @@ def _search_stage(target, camera, P, xy_all, bearings, comp, m, skip_below, gate
     # nearest compatible blob of every emitter under every hypothesis, in chunks (bounded memory)
     j = np.empty((H, N), dtype=int)
     dmin = np.empty((H, N))
-    okc = comp.T[None]
+    bad = ~comp.T[None]  # (1, N, nb)
+    bx, by = xy_all[:, 0], xy_all[:, 1]
     for c0 in range(0, H, 4096):
-        d2 = ((proj[c0:c0 + 4096, :, None, :] - xy_all[None, None, :, :]) ** 2).sum(-1)  # (h, N, nb)
-        d2 = np.where(okc, d2, np.inf)
+        px = proj[c0:c0 + 4096, :, 0, None]
+        py = proj[c0:c0 + 4096, :, 1, None]
+        dx = px - bx  # (h, N, nb): x and y apart, no (h, N, nb, 2) temporary and no reduce over a 2-axis
+        dy = py - by
+        d2 = dx * dx
+        d2 += dy * dy
+        if bad.any():
+            d2[np.broadcast_to(bad, d2.shape)] = np.inf
         jj = np.argmin(d2, axis=2)
         j[c0:c0 + 4096] = jj
-        dmin[c0:c0 + 4096] = np.take_along_axis(d2, jj[..., None], axis=2)[..., 0]
+        dmin[c0:c0 + 4096] = d2.min(axis=2)
     vis, vis_narrow = expected_visible(target, Rh, th, None, frame_index, cfg.cone_margin_deg,
                                        also_margin_deg=-cfg.cone_margin_deg)
     # an emitter the hypothesis says is hidden (cone, body) cannot explain a blob
