@@ -464,6 +464,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                    help="stage times in frames.csv and the frames/s figures: wall clock, or this process's "
                         "CPU time (fair on a loaded machine) [wall]")
+    p.add_argument("--repeat", type=int, default=1, metavar="N",
+                   help="benchmark: run every frame N times from the same tracker state and keep the fastest "
+                        "stage times (the poses are those of the last run; other load on the machine then "
+                        "distorts the frames/s figures far less) [1]")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(func=run_track)
 
@@ -529,7 +533,7 @@ def run_track(args) -> int:
             checked_size = True
             if args.no_tracking:
                 tracker.reset()
-            r = tracker.process(fr.image, k)
+            r = _process_repeated(tracker, fr.image, k, max(1, int(args.repeat or 1)))
             m = r.blob_of >= 0
             ids = [tgt.ids[e] for e in np.flatnonzero(m)]
             row.update(status=r.status, time_us=r.time_us, blobs=len(r.blobs), labelled=int(m.sum()),
@@ -584,6 +588,21 @@ def run_track(args) -> int:
     if interrupted:
         return 130
     return 0 if report["poses"] > 0 else 1
+
+
+def _process_repeated(tracker: Tracker, image, k: int, n: int) -> FrameResult:
+    """tracker.process n times from the same state; the last result with the fastest stage times."""
+    if n <= 1:
+        return tracker.process(image, k)
+    state = (list(tracker.history), tracker.ambiguous)
+    best = None
+    for i in range(n):
+        tracker.history, tracker.ambiguous = list(state[0]), state[1]
+        r = tracker.process(image, k)
+        if best is None or r.time_us < best[0]:
+            best = (r.time_us, r.detect_us, r.label_us, r.solve_us)
+    r.detect_us, r.label_us, r.solve_us = best[1:]
+    return r
 
 
 def _finish_row(writers, rows, row, bar):

@@ -366,3 +366,12 @@ def test_vectorised_gauss_newton_matches_the_solver_reference():
         Ra, ta = _gauss_newton_np(P, b, R0, t + 0.01)
         Rb, tb, cb = _gn_bearing(P, b, R0, t + 0.01, iters=10)
         assert np.abs(Ra - Rb).max() < 1e-7 and np.abs(ta - tb).max() < 1e-7
+
+
+def test_repeat_benchmark_gives_the_same_poses(tmp_path):
+    d = copy_sample(tmp_path, frames=6)
+    assert track(str(d), tmp_path / "a", "--no-ap3p") == 0
+    assert track(str(d), tmp_path / "b", "--no-ap3p", "--repeat", "3") == 0
+    a = [ln for ln in open(tmp_path / "a" / "poses.tum") if not ln.startswith("#")]
+    b = [ln for ln in open(tmp_path / "b" / "poses.tum") if not ln.startswith("#")]
+    assert len(a) == 6 and a == b
