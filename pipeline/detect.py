@@ -597,6 +597,9 @@ def _refine(wf, rows, x0, y0, cfg):
                 rows[q][0], rows[q][1] = x0 + p[0], y0 + p[1]
 
 
+_DIAG7 = np.arange(7)
+
+
 def _batch_fit(gray, rows, cfg, W, H, iters: int = 5):
     """Gaussian + background-plane fit of every lone spot at once (batched Gauss-Newton over a disk of
     radius ``fit_radius`` around each spot): the same model as :func:`_fit_gaussians`, a fraction of its
@@ -643,11 +646,12 @@ def _batch_fit(gray, rows, cfg, W, H, iters: int = 5):
         J[:, :, 1] = Ag * dx / s2
         J[:, :, 2] = Ag * dy / s2
         J[:, :, 3] = Ag * r2 / (s2 * s[:, None])
-        JtJ = np.einsum("kpi,kpj->kij", J, J)
-        JtJ[:, range(7), range(7)] *= 1.0 + 1e-9
-        Jtr = np.einsum("kpi,kp->ki", J, res)
+        Jt = J.transpose(0, 2, 1)
+        JtJ = Jt @ J
+        JtJ[:, _DIAG7, _DIAG7] *= 1.0 + 1e-9
+        Jtr = Jt @ res[..., None]
         try:
-            step = np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
+            step = np.linalg.solve(JtJ, Jtr)[..., 0]
         except np.linalg.LinAlgError:
             return
         step = np.where(np.isfinite(step), step, 0.0)
