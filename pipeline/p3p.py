@@ -54,13 +54,25 @@ What differs from the original paper's code (all documented in the README):
   last-bit norm of the bearings); a candidate whose depths then miss the
   three distance equations by more than ``1e-8`` relative, or with a depth
   ``<= 0``, is dropped (a genuine root polishes to ~1e-15; what fails is, for
-  inconsistent input, a root whose third point lies behind its bearing).
+  inconsistent input, a root whose third point lies behind its bearing);
+* a final acceptance check on every pose before it is returned:
+  ``|ex.ex - 1| + |ey.ey - 1| + |ex.ey| <= ORTHO_TOL = 5e-10`` (``ex``, ``ey``
+  the target axes in the camera; the sum bounds ``|R R^T - I|``) and ``t``
+  finite.  A genuine candidate is at ~1e-13; what fails is numerical garbage
+  from an ill-conditioned problem (narrow field, near-degenerate triangle).
 
-Bad input gives ``n = 0``: non-finite values, bearings that are not unit
-(``| |f|^2 - 1 | > 1e-6``; bearings are *not* renormalised), bearings whose
-determinant ``|det[f1 f2 f3]| <= 1e-12`` (identical, parallel or coplanar
-bearings: collinear image points), coincident or collinear points, ``a <= 0``,
-``b <= 0`` or ``b / a`` not representable.  Wrong shapes or dtypes raise ``ValueError`` / ``TypeError``.
+Bad input gives ``n = 0`` (every test scale-invariant): non-finite values,
+bearings that are not unit (``| |f|^2 - 1 | > 1e-6``; within that they are
+renormalised, by a second-order series, unless already unit to ``1e-15``:
+the tau frame assumes unit bearings and in a narrow field a 1e-10 length
+error is a large angle error), bearings whose determinant ``|det[f1 f2 f3]|
+<= 1e-12`` (identical, parallel or coplanar bearings: collinear image points),
+sizes (``a``, ``b``, the longest side of the point triangle) outside
+``[1e-64, 1e64]`` (the general quartic carries the fourth power of the size),
+thin triangles ``2 area / longest side^2 <= 1e-6`` (coincident or collinear
+points relative to their size; ``b / a`` outside about ``(1e-6, 1e6)`` for the
+tailored solvers), ``a <= 0``, ``b <= 0``.  Wrong shapes or dtypes raise
+``ValueError`` / ``TypeError``.
 """
 from __future__ import annotations
 
@@ -70,12 +82,18 @@ MAX_SOLUTIONS = 4
 
 #: bearings must satisfy | |f|^2 - 1 | <= UNIT_TOL
 UNIT_TOL = 1e-6
+#: bearings with | |f|^2 - 1 | <= UNIT_EXACT are used as given, the others renormalised
+UNIT_EXACT = 1e-15
 #: |det[f1 f2 f3]| <= DET_TOL: coplanar / parallel bearings, no solution
 DET_TOL = 1e-12
-#: points with |(P2-P1) x (P3-P1)| / |P2-P1| <= COLLINEAR_TOL * max(|P2-P1|, |P3-P1|) are collinear
-COLLINEAR_TOL = 1e-10
+#: triangles with 2 area / longest side^2 <= THIN_TOL are collinear / have coincident points
+THIN_TOL = 1e-6
+#: edge lengths and the longest side of the point triangle must lie in [SIZE_MIN, SIZE_MAX]
+SIZE_MIN, SIZE_MAX = 1e-64, 1e64
 #: a candidate whose relative distance residual exceeds this after polishing is dropped
 ACCEPT_TOL = 1e-8
+#: final check: |ex.ex - 1| + |ey.ey - 1| + |ex.ey| <= ORTHO_TOL (bounds |R R^T - I|), t finite
+ORTHO_TOL = 5e-10
 #: roots with |cos(theta)| > 1 + COS_TOL are dropped, the others clamped
 COS_TOL = 1e-6
 
@@ -201,12 +219,26 @@ def _dot(u, v):
 
 
 def _valid_bearings(f):
-    """Finite, unit to UNIT_TOL, |det| > DET_TOL."""
+    """Finite, unit to UNIT_TOL, |det| > DET_TOL: ``(ok, f)``, ``f`` renormalised where needed.
+
+    A problem whose three bearings are unit to UNIT_EXACT uses them as given;
+    otherwise all three are scaled by ``1 / sqrt(1 + n) = 1 - n (1/2 - 3/8 n)``
+    (``n = |f|^2 - 1``, error ``O(n^3) <= 1e-18``), as the C core does.
+    """
+    n = _dot(f, f) - 1.0
     ok = np.all(np.isfinite(f), axis=(-2, -1))
-    ok &= np.all(np.abs(_dot(f, f) - 1.0) <= UNIT_TOL, axis=-1)
+    ok &= np.all(np.abs(n) <= UNIT_TOL, axis=-1)
+    exact = np.all(np.abs(n) <= UNIT_EXACT, axis=-1)
+    f = np.where((ok & ~exact)[:, None, None], f * (1.0 - n * (0.5 - 0.375 * n))[..., None], f)
     fz = np.where(ok[:, None, None], f, 0.0)
     det = _dot(np.cross(fz[:, 0], fz[:, 1]), fz[:, 2])  # w . f3, as the C core
-    return ok & (np.abs(det) > DET_TOL)
+    return ok & (np.abs(det) > DET_TOL), f
+
+
+def _accept_pose(ex, ey, t):
+    """Final check: ``|ex.ex - 1| + |ey.ey - 1| + |ex.ey| <= ORTHO_TOL`` and ``t`` finite (NaN fails)."""
+    s = np.abs(_dot(ex, ex) - 1.0) + np.abs(_dot(ey, ey) - 1.0) + np.abs(_dot(ex, ey))
+    return s + np.sum(t * 0.0, axis=-1) <= ORTHO_TOL
 
 
 def _tau_frame(f):
@@ -444,24 +476,28 @@ def _general_numpy(f, g, normalized):
     N = f.shape[0]
     P = g.reshape(N, 3, 3)
     P1, P2, P3 = P[:, 0], P[:, 1], P[:, 2]
-    ok = _valid_bearings(f) & np.all(np.isfinite(P), axis=(1, 2))
+    okf, f = _valid_bearings(f)
+    ok = okf & np.all(np.isfinite(P), axis=(1, 2))
     v12, v13, v23 = P2 - P1, P3 - P1, P3 - P2
-    d12 = np.sqrt(_dot(v12, v12))
-    d13sq = _dot(v13, v13)
-    ok &= d12 > 0
+    D12, d13sq, D23 = _dot(v12, v12), _dot(v13, v13), _dot(v23, v23)
+    Dmax = np.maximum(np.maximum(D12, d13sq), D23)
+    # longest side within [SIZE_MIN, SIZE_MAX], P1 != P2
+    ok &= (Dmax >= SIZE_MIN * SIZE_MIN) & (Dmax <= SIZE_MAX * SIZE_MAX) & (D12 > 0)
+    d12 = np.sqrt(D12)
     d12s = np.where(ok, d12, 1.0)
     nx = v12 / d12s[:, None]
     w = np.cross(nx, v13)
     p2 = np.sqrt(_dot(w, w))  # = ny . (P3 - P1)
-    ok &= p2 > COLLINEAR_TOL * np.maximum(d12, np.sqrt(d13sq))
+    ok &= d12 * p2 > THIN_TOL * Dmax  # thinness: 2 area / longest side^2
     p2s = np.where(ok, p2, 1.0)
     nz = w / p2s[:, None]
+    nz = nz - _dot(nz, nx)[:, None] * nx  # nz . nx is rounding times |P3 - P1| / p2: project it out
     ny = np.cross(nz, nx)
     p1 = _dot(nx, v13)
     Nmat = np.stack([nx, ny, nz], axis=1)  # world -> target frame (rows)
     fs = np.where(ok[:, None, None], f, np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]))
     fr = _tau_frame(fs)
-    d2 = np.stack([d12 * d12, _dot(v23, v23), d13sq], axis=1)
+    d2 = np.stack([D12, D23, d13sq], axis=1)
     if normalized:  # ch. IV.B: solve in units of d12 (Table 4 row 2)
         inv_d = 1.0 / d12s
         p1n, p2n, one = p1 * inv_d, p2s * inv_d, np.ones(N)
@@ -486,14 +522,16 @@ def _general_numpy(f, g, normalized):
     Rc = np.stack([ex, ey, ez], axis=-1)  # target frame -> camera (columns)
     R = Rc @ Nmat[:, None]
     t = X1 - np.einsum("nsij,nj->nsi", R, P1)
-    return _pack(R, t, okc)
+    return _pack(R, t, okc & _accept_pose(ex, ey, t))
 
 
 def _orthogonal_numpy(f, a, b):
     N = f.shape[0]
-    ok = _valid_bearings(f) & np.isfinite(a) & np.isfinite(b) & (a > 0) & (b > 0)
+    okf, f = _valid_bearings(f)
+    # a, b within [SIZE_MIN, SIZE_MAX] (NaN, inf, <= 0 fail), thinness u / (1 + u^2) > THIN_TOL
+    ok = okf & (a >= SIZE_MIN) & (a <= SIZE_MAX) & (b >= SIZE_MIN) & (b <= SIZE_MAX)
     u = np.where(ok, b, 1.0) / np.where(ok, a, 1.0)
-    ok &= (u * u > 0) & np.isfinite(u * u) & np.isfinite(1.0 / (u * u))  # b / a representable
+    ok &= u > THIN_TOL * (1.0 + u * u)
     a = np.where(ok, a, 1.0)
     u = np.where(ok, u, 1.0)
     fs = np.where(ok[:, None, None], f, np.eye(3))
@@ -510,7 +548,7 @@ def _orthogonal_numpy(f, a, b):
     ez = np.cross(ex, ey)
     R = np.stack([ex, ey, ez], axis=-1)
     t = X[:, :, 0] * a[:, None, None]
-    return _pack(R, t, okc)
+    return _pack(R, t, okc & _accept_pose(ex, ey, t))
 
 
 _NUMPY = {

@@ -27,6 +27,26 @@
  *  6. pose from the camera-frame points X_i = l_i f_i: the target-frame axes
  *     in the camera are ex = (X2 - X1) / d12, ey = (X3 - X1 - p1 ex) / p2,
  *     ez = ex x ey; R = [ex ey ez] N, t = X1 - R P1.
+ *  7. final acceptance: |ex.ex - 1| + |ey.ey - 1| + |ex.ey| <= OP_ORTHO_TOL
+ *     and t finite, or the candidate is dropped (before anything is written).
+ *     That sum bounds |R R^T - I| (N is orthonormal to rounding), so no
+ *     returned rotation is off by more than OP_ORTHO_TOL = 5e-10, whatever
+ *     the conditioning; a genuine candidate is at ~1e-13 (1e5 protocol
+ *     trials: worst 2e-13), so this drops only numerical garbage.
+ *
+ * Input checks (all scale-invariant, done once, before any solving):
+ *  - bearings unit to OP_UNIT_TOL; those off by more than OP_UNIT_EXACT (a few
+ *    ulps) are renormalised first (second-order series, no square root): the
+ *    tau frame and the distance equations assume unit bearings, and in a
+ *    narrow field a 1e-10 length error is a large angle error;
+ *  - |det[f1 f2 f3]| > OP_DET_TOL;
+ *  - sizes (edge lengths, the longest side of the point triangle) within
+ *    [OP_SIZE_MIN, OP_SIZE_MAX] = [1e-64, 1e64]: the general quartic's
+ *    coefficients carry the fourth power of the size, the residuals its square;
+ *  - thinness 2 area / longest side^2 > OP_THIN_TOL = 1e-6 (collinear or
+ *    coincident points relative to their size; u / (1 + u^2) for the
+ *    canonical triangle: 1e-6 < u < 1e6): below it the pose axes amplify
+ *    rounding by more than 1e6.
  */
 #include "p3p.h"
 
@@ -35,9 +55,13 @@
 #include <string.h>
 
 #define OP_UNIT_TOL 1e-6
+#define OP_UNIT_EXACT 1e-15 /* |f.f - 1| of a normalised double vector: <= 5.6e-16 */
 #define OP_DET_TOL 1e-12
-#define OP_COLLINEAR_TOL 1e-10
+#define OP_THIN_TOL 1e-6
+#define OP_SIZE_MIN 1e-64
+#define OP_SIZE_MAX 1e64
 #define OP_ACCEPT_TOL 1e-8
+#define OP_ORTHO_TOL 5e-10
 #define OP_COS_TOL 1e-6
 /* polishing (the NumPy reference uses the same counts) */
 #define OP_QUARTIC_NEWTON 0
@@ -74,18 +98,14 @@ static double op_dist2(const double *u, const double *v)
     return d0 * d0 + d1 * d1 + d2 * d2;
 }
 
-/* Step 1 with the bearing checks; 0 if the bearings are unusable. */
-static int op_tau_frame(const double f[9], op_tau *T)
+/* Step 1 for unit bearings: 0 if they are identical, parallel or coplanar. */
+static inline int op_tau_unit(const double f[9], op_tau *T)
 {
     const double *f1 = f, *f2 = f + 3, *f3 = f + 6;
     double w[3], v[3], det, inv_s;
-    /* unit to OP_UNIT_TOL; NaN and inf fail these comparisons too */
-    if (!(fabs(op_dot(f1, f1) - 1.0) <= OP_UNIT_TOL) || !(fabs(op_dot(f2, f2) - 1.0) <= OP_UNIT_TOL) ||
-        !(fabs(op_dot(f3, f3) - 1.0) <= OP_UNIT_TOL))
-        return 0;
     op_cross(f1, f2, w);
     det = op_dot(w, f3);
-    if (!(fabs(det) > OP_DET_TOL)) return 0; /* identical, parallel or coplanar bearings */
+    if (!(fabs(det) > OP_DET_TOL)) return 0;
     /* tz = w / |w|, ty = tz x f1: y = ((w x f1) . f3) / |w|, z = det / |w|;
      * the dot products run while the square root and the division do */
     op_cross(w, f1, v);
@@ -99,6 +119,49 @@ static int op_tau_frame(const double f[9], op_tau *T)
     T->g23 = op_dist2(f2, f3);
     T->g13 = op_dist2(f1, f3);
     return 1;
+}
+
+#if defined(__GNUC__)
+#define OP_COLD __attribute__((noinline, cold))
+#else
+#define OP_COLD
+#endif
+
+/* Bearings not unit to a few ulps: unit to OP_UNIT_TOL (NaN and inf fail)
+ * and renormalised into fn, or unusable (NULL).  1 / sqrt(1 + n) =
+ * 1 - n (1/2 - 3/8 n) + O(n^3), |n|^3 <= 1e-18.  Out of line: the common
+ * path keeps its registers. */
+static OP_COLD const double *op_tau_renormalised(const double f[9], double fn[9], op_tau *T)
+{
+    const double n1 = op_dot(f, f) - 1.0, n2 = op_dot(f + 3, f + 3) - 1.0, n3 = op_dot(f + 6, f + 6) - 1.0;
+    const double s1 = 1.0 - n1 * (0.5 - 0.375 * n1), s2 = 1.0 - n2 * (0.5 - 0.375 * n2),
+                 s3 = 1.0 - n3 * (0.5 - 0.375 * n3);
+    int k;
+    if (!(fabs(n1) <= OP_UNIT_TOL) || !(fabs(n2) <= OP_UNIT_TOL) || !(fabs(n3) <= OP_UNIT_TOL)) return 0;
+    for (k = 0; k < 3; k++) {
+        fn[k] = s1 * f[k];
+        fn[3 + k] = s2 * f[3 + k];
+        fn[6 + k] = s3 * f[6 + k];
+    }
+    return op_tau_unit(fn, T) ? fn : 0;
+}
+
+/* Step 1 with the bearing checks; returns the bearings to use (f, or fn when
+ * they had to be renormalised), NULL if they are unusable. */
+static inline const double *op_tau_frame(const double f[9], double fn[9], op_tau *T)
+{
+    if (!(fabs(op_dot(f, f) - 1.0) <= OP_UNIT_EXACT) || !(fabs(op_dot(f + 3, f + 3) - 1.0) <= OP_UNIT_EXACT) ||
+        !(fabs(op_dot(f + 6, f + 6) - 1.0) <= OP_UNIT_EXACT))
+        return op_tau_renormalised(f, fn, T);
+    return op_tau_unit(f, T) ? f : 0;
+}
+
+/* Step 7: |ex.ex - 1| + |ey.ey - 1| + |ex.ey| <= OP_ORTHO_TOL and t finite
+ * (t * 0 is NaN for inf and NaN); NaN anywhere fails. */
+static inline int op_accept_pose(const double ex[3], const double ey[3], const double t[3])
+{
+    const double xx = op_dot(ex, ex), yy = op_dot(ey, ey), xy = op_dot(ex, ey);
+    return fabs(xx - 1.0) + fabs(yy - 1.0) + fabs(xy) + (t[0] * 0.0 + t[1] * 0.0 + t[2] * 0.0) <= OP_ORTHO_TOL;
 }
 
 /* Cardano's y - Pt / y with y = cbrt(x), x >= 0: the bit estimate, one Halley
@@ -318,7 +381,7 @@ typedef struct {
 static int op_general_geometry_init(const double P[9], op_general_geometry *G)
 {
     const double *P1 = P, *P2 = P + 3, *P3 = P + 6;
-    double v12[3], v13[3], w[3], d12, d13sq, p2, inv;
+    double v12[3], v13[3], w[3], D12, D13, D23, Dmax, d12, p2, inv, c;
     int k;
     for (k = 0; k < 9; k++)
         if (!isfinite(P[k])) return 0;
@@ -326,31 +389,39 @@ static int op_general_geometry_init(const double P[9], op_general_geometry *G)
         v12[k] = P2[k] - P1[k];
         v13[k] = P3[k] - P1[k];
     }
-    d12 = sqrt(op_dot(v12, v12));
-    d13sq = op_dot(v13, v13);
-    if (!(d12 > 0.0)) return 0;
+    D12 = op_dot(v12, v12);
+    D13 = op_dot(v13, v13);
+    D23 = op_dist2(P3, P2);
+    Dmax = D12 > D13 ? D12 : D13;
+    Dmax = D23 > Dmax ? D23 : Dmax;
+    /* longest side within [OP_SIZE_MIN, OP_SIZE_MAX] (inf fails), P1 != P2 */
+    if (!(Dmax >= OP_SIZE_MIN * OP_SIZE_MIN && Dmax <= OP_SIZE_MAX * OP_SIZE_MAX) || !(D12 > 0.0)) return 0;
+    d12 = sqrt(D12);
     inv = 1.0 / d12;
     G->N[0] = v12[0] * inv;
     G->N[1] = v12[1] * inv;
     G->N[2] = v12[2] * inv;
     op_cross(G->N, v13, w);
     p2 = sqrt(op_dot(w, w));
-    {
-        const double scale = d12 > sqrt(d13sq) ? d12 : sqrt(d13sq);
-        if (!(p2 > OP_COLLINEAR_TOL * scale) || !isfinite(p2)) return 0;
-    }
+    /* thinness: 2 area / longest side^2 = d12 p2 / Dmax (collinear or coincident points) */
+    if (!(d12 * p2 > OP_THIN_TOL * Dmax)) return 0;
     G->inv_p2 = 1.0 / p2;
     G->N[6] = w[0] * G->inv_p2;
     G->N[7] = w[1] * G->inv_p2;
     G->N[8] = w[2] * G->inv_p2;
+    /* nz . nx is rounding times |P3 - P1| / p2 (up to 1e6 ulps): project it out */
+    c = op_dot(G->N + 6, G->N);
+    G->N[6] -= c * G->N[0];
+    G->N[7] -= c * G->N[1];
+    G->N[8] -= c * G->N[2];
     op_cross(G->N + 6, G->N, G->N + 3);
     G->p1 = op_dot(G->N, v13);
     G->p2 = p2;
     G->d12 = d12;
     G->inv_d12 = inv;
-    G->D[0] = d12 * d12;
-    G->D[1] = op_dist2(P3, P2);
-    G->D[2] = d13sq;
+    G->D[0] = D12;
+    G->D[1] = D23;
+    G->D[2] = D13;
     return 1;
 }
 
@@ -380,33 +451,51 @@ static void op_coeffs_general(const op_tau *T, double p1, double p2, double d12,
     c[3] = a0 * inv;
 }
 
-/* Step 6 for the general geometry; X scaled by `scale` (1, or d12 when the
- * depths are in units of d12). */
-static void op_pose_general(const double f[9], const double l[3], const op_general_geometry *G,
-                            const double P1[3], double p1, double inv_d, double inv_p2, double scale,
-                            double R[9], double t[3])
+/* Steps 6-7 for the general geometry; X scaled by `scale` (1, or d12 when the
+ * depths are in units of d12).  Writes R, t and returns 1 if accepted, else 0
+ * (nothing written).  Scalars, as op_pose_canonical. */
+static int op_pose_general(const double f[9], const double l[3], const op_general_geometry *G,
+                           const double P1[3], double p1, double inv_d, double inv_p2, double scale,
+                           double R[9], double t[3])
 {
-    double ex[3], ey[3], ez[3], X1[3];
-    int r, c;
-    for (r = 0; r < 3; r++) {
-        X1[r] = l[0] * f[r];
-        ex[r] = (l[1] * f[3 + r] - X1[r]) * inv_d;
-        ey[r] = (l[2] * f[6 + r] - X1[r] - p1 * ex[r]) * inv_p2;
+    const double *N = G->N;
+    const double l1 = l[0], l2 = l[1], l3 = l[2];
+    const double X0 = l1 * f[0], X1 = l1 * f[1], X2 = l1 * f[2];
+    const double ex0 = (l2 * f[3] - X0) * inv_d, ex1 = (l2 * f[4] - X1) * inv_d, ex2 = (l2 * f[5] - X2) * inv_d;
+    const double ey0 = (l3 * f[6] - X0 - p1 * ex0) * inv_p2, ey1 = (l3 * f[7] - X1 - p1 * ex1) * inv_p2,
+                 ey2 = (l3 * f[8] - X2 - p1 * ex2) * inv_p2;
+    const double ez0 = ex1 * ey2 - ex2 * ey1, ez1 = ex2 * ey0 - ex0 * ey2, ez2 = ex0 * ey1 - ex1 * ey0;
+    double Rl[9], t0, t1, t2;
+    int c;
+    for (c = 0; c < 3; c++) {
+        Rl[c] = ex0 * N[c] + ey0 * N[3 + c] + ez0 * N[6 + c];
+        Rl[3 + c] = ex1 * N[c] + ey1 * N[3 + c] + ez1 * N[6 + c];
+        Rl[6 + c] = ex2 * N[c] + ey2 * N[3 + c] + ez2 * N[6 + c];
     }
-    op_cross(ex, ey, ez);
-    for (r = 0; r < 3; r++) {
-        for (c = 0; c < 3; c++) R[3 * r + c] = ex[r] * G->N[c] + ey[r] * G->N[3 + c] + ez[r] * G->N[6 + c];
-        t[r] = scale * X1[r] - (R[3 * r] * P1[0] + R[3 * r + 1] * P1[1] + R[3 * r + 2] * P1[2]);
+    t0 = scale * X0 - (Rl[0] * P1[0] + Rl[1] * P1[1] + Rl[2] * P1[2]);
+    t1 = scale * X1 - (Rl[3] * P1[0] + Rl[4] * P1[1] + Rl[5] * P1[2]);
+    t2 = scale * X2 - (Rl[6] * P1[0] + Rl[7] * P1[1] + Rl[8] * P1[2]);
+    {
+        /* step 7, as op_accept_pose */
+        const double xx = ex0 * ex0 + ex1 * ex1 + ex2 * ex2, yy = ey0 * ey0 + ey1 * ey1 + ey2 * ey2,
+                     xy = ex0 * ey0 + ex1 * ey1 + ex2 * ey2;
+        if (!(fabs(xx - 1.0) + fabs(yy - 1.0) + fabs(xy) + (t0 * 0.0 + t1 * 0.0 + t2 * 0.0) <= OP_ORTHO_TOL))
+            return 0;
     }
+    memcpy(R, Rl, sizeof Rl);
+    t[0] = t0;
+    t[1] = t1;
+    t[2] = t2;
+    return 1;
 }
 
 static int op_p3p_general(const double f[9], const double P[9], int normalized, double R[36], double t[12])
 {
     op_general_geometry G;
     op_tau T;
-    double c[4], l[4][3], p1, p2, d12, D[3];
-    int i, n;
-    if (!op_general_geometry_init(P, &G) || !op_tau_frame(f, &T)) return 0;
+    double c[4], l[4][3], p1, p2, d12, D[3], fn[9];
+    int i, k, n = 0;
+    if (!op_general_geometry_init(P, &G) || !(f = op_tau_frame(f, fn, &T))) return 0;
     if (normalized) { /* ch. IV.B: units of d12 */
         const double i2 = G.inv_d12 * G.inv_d12;
         p1 = G.p1 * G.inv_d12;
@@ -424,12 +513,12 @@ static int op_p3p_general(const double f[9], const double P[9], int normalized, 
         D[2] = G.D[2];
     }
     op_coeffs_general(&T, p1, p2, d12, c);
-    n = op_candidates(&T, c, p1, p2, d12, D, l);
-    for (i = 0; i < n; i++) {
+    k = op_candidates(&T, c, p1, p2, d12, D, l);
+    for (i = 0; i < k; i++) {
         if (normalized)
-            op_pose_general(f, l[i], &G, P, p1, 1.0, 1.0 / p2, G.d12, R + 9 * i, t + 3 * i);
+            n += op_pose_general(f, l[i], &G, P, p1, 1.0, 1.0 / p2, G.d12, R + 9 * n, t + 3 * n);
         else
-            op_pose_general(f, l[i], &G, P, p1, G.inv_d12, G.inv_p2, 1.0, R + 9 * i, t + 3 * i);
+            n += op_pose_general(f, l[i], &G, P, p1, G.inv_d12, G.inv_p2, 1.0, R + 9 * n, t + 3 * n);
     }
     return n;
 }
@@ -449,10 +538,12 @@ int op_p3p_kneip_normalized(const double f[9], const double P[9], double R[36], 
 
 int op_orthogonal_geometry_init(op_orthogonal_geometry *g, double a, double b)
 {
-    const double u = b / a;
+    /* a, b within [OP_SIZE_MIN, OP_SIZE_MAX] (NaN, inf, <= 0 fail), then
+     * thinness ab / (a^2 + b^2) = u / (1 + u^2) > OP_THIN_TOL */
+    const int sizes = a >= OP_SIZE_MIN && a <= OP_SIZE_MAX && b >= OP_SIZE_MIN && b <= OP_SIZE_MAX;
+    const double u = sizes ? b / a : NAN;
     const double u2 = u * u;
-    if (!(a > 0.0) || !(b > 0.0) || !isfinite(a) || !isfinite(b) || !(u2 > 0.0) || !isfinite(u2) ||
-        !isfinite(1.0 / u2)) {
+    if (!(u > OP_THIN_TOL * (1.0 + u2))) {
         g->a = g->b = g->u = g->inv_u = g->m2_inv_u = g->minv_u2 = g->d23sq = g->d13sq = NAN;
         return 0;
     }
@@ -467,32 +558,44 @@ int op_orthogonal_geometry_init(op_orthogonal_geometry *g, double a, double b)
     return 1;
 }
 
-/* Step 6 for the canonical frame: ex = X2 - X1, ey = (X3 - X2) / u (units of a). */
-static inline void op_pose_canonical(const double f[9], const double l[3], double inv_u, double a, double R[9],
-                              double t[3])
+/* Steps 6-7 for the canonical frame: ex = X2 - X1, ey = (X3 - X2) / u (units
+ * of a).  Writes R, t and returns 1 if accepted, else 0 (nothing written).
+ * Scalars, not 3-arrays: gcc -O2 keeps them in registers (arrays went
+ * through the stack: +60 instructions per candidate). */
+static inline int op_pose_canonical(const double f[9], const double l[3], double inv_u, double a, double R[9],
+                                    double t[3])
 {
-    double ex[3], ey[3], ez[3];
-    int r;
-    for (r = 0; r < 3; r++) {
-        const double X1 = l[0] * f[r], X2 = l[1] * f[3 + r], X3 = l[2] * f[6 + r];
-        ex[r] = X2 - X1;
-        ey[r] = (X3 - X2) * inv_u;
-        t[r] = a * X1;
-    }
-    op_cross(ex, ey, ez);
-    for (r = 0; r < 3; r++) {
-        R[3 * r] = ex[r];
-        R[3 * r + 1] = ey[r];
-        R[3 * r + 2] = ez[r];
-    }
+    const double l1 = l[0], l2 = l[1], l3 = l[2];
+    const double X0 = l1 * f[0], X1 = l1 * f[1], X2 = l1 * f[2];
+    const double Y0 = l2 * f[3], Y1 = l2 * f[4], Y2 = l2 * f[5];
+    const double ex0 = Y0 - X0, ex1 = Y1 - X1, ex2 = Y2 - X2;
+    const double ey0 = (l3 * f[6] - Y0) * inv_u, ey1 = (l3 * f[7] - Y1) * inv_u, ey2 = (l3 * f[8] - Y2) * inv_u;
+    const double t0 = a * X0, t1 = a * X1, t2 = a * X2;
+    /* step 7, as op_accept_pose */
+    const double xx = ex0 * ex0 + ex1 * ex1 + ex2 * ex2, yy = ey0 * ey0 + ey1 * ey1 + ey2 * ey2,
+                 xy = ex0 * ey0 + ex1 * ey1 + ex2 * ey2;
+    if (!(fabs(xx - 1.0) + fabs(yy - 1.0) + fabs(xy) + (t0 * 0.0 + t1 * 0.0 + t2 * 0.0) <= OP_ORTHO_TOL)) return 0;
+    R[0] = ex0;
+    R[1] = ey0;
+    R[2] = ex1 * ey2 - ex2 * ey1;
+    R[3] = ex1;
+    R[4] = ey1;
+    R[5] = ex2 * ey0 - ex0 * ey2;
+    R[6] = ex2;
+    R[7] = ey2;
+    R[8] = ex0 * ey1 - ex1 * ey0;
+    t[0] = t0;
+    t[1] = t1;
+    t[2] = t2;
+    return 1;
 }
 
 int op_p3p_kneip_orthogonal(const double f[9], const op_orthogonal_geometry *g, double R[36], double t[12])
 {
     op_tau T;
-    double c[4], l[4][3];
-    int i, n;
-    if (!(g->u > 0.0) || !op_tau_frame(f, &T)) return 0;
+    double c[4], l[4][3], fn[9];
+    int i, k, n = 0;
+    if (!(g->u > 0.0) || !(f = op_tau_frame(f, fn, &T))) return 0;
     {
         /* Table 4 row 3 (p1 = 1, p2 = u), homogenised, factored, divided by a4 = -u^2:
          * a3 = 2u (b (y^2 + z^2) - x y), a2 = u^2 (x^2 + y^2) - (x - y b)^2 - b^2 z^2,
@@ -504,17 +607,17 @@ int op_p3p_kneip_orthogonal(const double f[9], const op_orthogonal_geometry *g, 
         c[2] = g->m2_inv_u * y * w;
         c[3] = g->minv_u2 * w2;
     }
-    n = op_candidates_canonical(&T, c, g->u, g->d23sq, l);
-    for (i = 0; i < n; i++) op_pose_canonical(f, l[i], g->inv_u, g->a, R + 9 * i, t + 3 * i);
+    k = op_candidates_canonical(&T, c, g->u, g->d23sq, l);
+    for (i = 0; i < k; i++) n += op_pose_canonical(f, l[i], g->inv_u, g->a, R + 9 * n, t + 3 * n);
     return n;
 }
 
 int op_p3p_kneip_square(const double f[9], double a, double R[36], double t[12])
 {
     op_tau T;
-    double c[4], l[4][3];
-    int i, n;
-    if (!(a > 0.0) || !isfinite(a) || !op_tau_frame(f, &T)) return 0;
+    double c[4], l[4][3], fn[9];
+    int i, k, n = 0;
+    if (!(a >= OP_SIZE_MIN && a <= OP_SIZE_MAX) || !(f = op_tau_frame(f, fn, &T))) return 0;
     {
         /* Table 4 row 4 (p1 = p2 = 1), homogenised, factored, divided by a4 = -1 */
         const double x = T.x, y = T.y, z = T.z, b = T.b;
@@ -524,7 +627,7 @@ int op_p3p_kneip_square(const double f[9], double a, double R[36], double t[12])
         c[2] = -2.0 * y * w;
         c[3] = -w2;
     }
-    n = op_candidates_canonical(&T, c, 1.0, 1.0, l);
-    for (i = 0; i < n; i++) op_pose_canonical(f, l[i], 1.0, a, R + 9 * i, t + 3 * i);
+    k = op_candidates_canonical(&T, c, 1.0, 1.0, l);
+    for (i = 0; i < k; i++) n += op_pose_canonical(f, l[i], 1.0, a, R + 9 * n, t + 3 * n);
     return n;
 }

@@ -8,9 +8,18 @@
  * point i; P = three world points P[3*i+c].  Outputs: R[9*s+3*r+c] (row-major,
  * solution s), t[3*s+c]; X_cam = R X_world + t.  Returns the solution count
  * 0..4; slots >= the count are left untouched.  Degenerate or non-finite
- * input returns 0: bearings not unit (| |f|^2 - 1 | > 1e-6, they are not
- * renormalised), |det[f1 f2 f3]| <= 1e-12 (identical, parallel or coplanar
- * bearings), coincident or collinear points, edge lengths <= 0.
+ * input returns 0 (every test scale-invariant):
+ *  - bearings not unit (| |f|^2 - 1 | > 1e-6); within that they are
+ *    renormalised (those already unit to 1e-15 are used as given);
+ *  - |det[f1 f2 f3]| <= 1e-12 (identical, parallel or coplanar bearings);
+ *  - sizes out of [1e-64, 1e64] (a, b, or the longest side of the triangle
+ *    P1 P2 P3: the general quartic carries the fourth power of the size);
+ *  - thin triangles, 2 area / longest side^2 <= 1e-6 (coincident or
+ *    collinear points relative to their size; for the canonical triangle
+ *    b / a outside about (1e-6, 1e6)).
+ * Every returned pose passes a final check: |R R^T - I| <= 5e-10 (det +1)
+ * and t finite; a candidate that fails it (numerical garbage from an
+ * ill-conditioned problem) is dropped before anything is written.
  *
  * Every candidate is checked against the three distance equations and, where
  * they miss by more than 1e-13 (relative; OP_GN_TOL in p3p.c, -DOP_GN_TOL=0
@@ -42,8 +51,9 @@ typedef struct {
     double d13sq;     /* 1 + u^2: squared diagonal P1P3 in units of a */
 } op_orthogonal_geometry;
 
-/* Precompute once per target; returns 1 if a, b are finite and > 0 (and b/a
- * representable), else 0 (and the solver then returns 0 for this geometry). */
+/* Precompute once per target; returns 1 if a, b are in [1e-64, 1e64] and
+ * b/a / (1 + (b/a)^2) > 1e-6, else 0 (and the solver then returns 0 for this
+ * geometry). */
 int op_orthogonal_geometry_init(op_orthogonal_geometry *g, double a, double b);
 
 /* Tailored solver (ch. IV.C, Table 4 row 3), canonical points as above,
