@@ -22,6 +22,7 @@ import time
 import numpy as np
 
 from .errors import UserError
+from .protocol import random_rotations
 
 
 def add_parser(subparsers) -> None:
@@ -44,20 +45,11 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _random_rotations(rng, n):
-    q = rng.normal(size=(n, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q.T
-    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-                     2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                     2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1).reshape(n, 3, 3)
-
-
 def synthetic_views(target, camera, frames, noise_px, range_m, rng):
     """Random views: returns (bearings (F,N,3) NaN where unseen, visible (F,N), R (F,3,3), t (F,3))."""
     P = target.positions
     n = len(P)
-    R = _random_rotations(rng, frames)
+    R = random_rotations(frames, rng)
     rmin, rmax = range_m
     dist = rng.uniform(rmin, rmax, frames)
     # centre pixel uniform over the inner 80 % of the image

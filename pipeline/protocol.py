@@ -15,23 +15,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from .tum import matrix_from_quat
+
 
 def random_rotations(n: int, rng: np.random.Generator) -> np.ndarray:
     """``(n, 3, 3)`` rotations uniform on SO(3) (normalised Gaussian quaternions)."""
-    q = rng.standard_normal((n, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q.T
-    R = np.empty((n, 3, 3))
-    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    R[:, 0, 1] = 2 * (x * y - z * w)
-    R[:, 0, 2] = 2 * (x * z + y * w)
-    R[:, 1, 0] = 2 * (x * y + z * w)
-    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    R[:, 1, 2] = 2 * (y * z - x * w)
-    R[:, 2, 0] = 2 * (x * z - y * w)
-    R[:, 2, 1] = 2 * (y * z + x * w)
-    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
+    return matrix_from_quat(rng.standard_normal((n, 4)))
 
 
 def rectangle(u: float) -> np.ndarray:

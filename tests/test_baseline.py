@@ -6,21 +6,13 @@ from pipeline.baseline import METHODS, opencv_pose, square_faces
 from pipeline.cli import main
 from pipeline.solve import PoseResult
 from pipeline.target import load_target
-
-
-def rotations(rng, n):
-    q = rng.normal(size=(n, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q.T
-    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-                     2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                     2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1).reshape(n, 3, 3)
+from pipeline.protocol import random_rotations
 
 
 def views(target, M, seed):
     rng = np.random.default_rng(seed)
     P = target.positions
-    R = rotations(rng, M)
+    R = random_rotations(M, rng)
     d = rng.normal(size=(M, 3))
     d[:, 2] = np.abs(d[:, 2]) + 2
     d /= np.linalg.norm(d, axis=1, keepdims=True)

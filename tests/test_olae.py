@@ -7,17 +7,9 @@ import numpy as np
 import pytest
 
 from pipeline.olae import MAX_TAILORED_POINTS, OlaeTarget, cayley, olae, olae_ok, olae_tailored, skew
+from pipeline.protocol import random_rotations
 
 CORE = os.path.join(os.path.dirname(__file__), "..", "pipeline", "core")
-
-
-def rotations(rng, n):
-    q = rng.normal(size=(n, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q.T
-    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-                     2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                     2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1).reshape(n, 3, 3)
 
 
 def axis_angle(axis, angle):
@@ -47,7 +39,7 @@ def make_problem(rng, R, npts=6, noise=0.0, scale=1.0):
 
 @pytest.mark.parametrize("backend", ["c", "numpy"])
 def test_exact_pose_random_and_near_180(rng, backend):
-    R = np.concatenate([rotations(rng, 500), near_180(rng, 300),
+    R = np.concatenate([random_rotations(500, rng), near_180(rng, 300),
                         axis_angle(np.eye(3), np.full(3, np.pi)),  # exactly 180 about x, y, z
                         axis_angle(rng.normal(size=(20, 3)), np.full(20, np.pi))])
     for npts in (3, 4, 8):
@@ -77,7 +69,7 @@ def test_cayley_matches_definition(rng):
 
 
 def test_c_matches_numpy_noisy_weighted(rng):
-    R = np.concatenate([rotations(rng, 400), near_180(rng, 100)])
+    R = np.concatenate([random_rotations(400, rng), near_180(rng, 100)])
     P, Q, _ = make_problem(rng, R, 7, noise=0.05)
     w = rng.uniform(0.0, 2.0, (len(R), 7))
     w[:, 0] = 0.0  # a dropped point
@@ -89,7 +81,7 @@ def test_c_matches_numpy_noisy_weighted(rng):
 
 
 def test_zero_weight_drops_point(rng):
-    R = rotations(rng, 50)
+    R = random_rotations(50, rng)
     P, Q, _ = make_problem(rng, R, 6, noise=0.05)
     Q[:, 0] += 100.0  # an outlier, weighted out
     w = np.ones(6)
@@ -107,7 +99,7 @@ def test_prior_removes_singularity_and_matches(rng):
     for backend in ("c", "numpy"):
         Re, te = olae(P, Q, prior=R @ axis_angle([1, 2, 3], 0.01), backend=backend)
         assert np.max(np.abs(Re - R)) < 1e-9 and np.max(np.abs(te - t)) < 1e-9
-    Pn, Qn, _ = make_problem(rng, rotations(rng, 200), 5, noise=0.01)
+    Pn, Qn, _ = make_problem(rng, random_rotations(200, rng), 5, noise=0.01)
     R0 = olae(Pn, Qn)[0]
     a = olae(Pn, Qn, prior=R0)
     b = olae(Pn, Qn, prior=R0, backend="numpy")
@@ -115,7 +107,7 @@ def test_prior_removes_singularity_and_matches(rng):
 
 
 def test_broadcast_and_noncontiguous(rng):
-    R = rotations(rng, 10)
+    R = random_rotations(10, rng)
     P = rng.normal(size=(5, 3))
     Q = np.einsum("mij,nj->mni", R, P) + 1.0
     Qnc = np.asfortranarray(Q)[:, ::1]
@@ -135,7 +127,7 @@ def test_tailored_equals_general(rng, backend):
     P = np.array([[-0.05, -0.15, 0], [0.05, -0.15, 0], [0.05, 0.15, 0], [-0.05, 0.15, 0]])  # thesis rectangle
     for body in (P, rng.normal(size=(9, 3))):
         T = OlaeTarget(body)
-        R = np.concatenate([rotations(rng, 300), near_180(rng, 50)])
+        R = np.concatenate([random_rotations(300, rng), near_180(rng, 50)])
         Q = np.einsum("mij,nj->mni", R, body) + rng.uniform(-20, 20, (len(R), 1, 3))
         Qn = Q + rng.normal(size=Q.shape) * 0.003
         a = olae_tailored(T, Qn, backend=backend)

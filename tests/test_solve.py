@@ -10,24 +10,16 @@ from pipeline.camera import load_camera
 from pipeline.demo import rotation_error_deg, synthetic_views
 from pipeline.solve import PoseResult, estimate_pose
 from pipeline.target import Emitter, Target, box_target, load_target
+from pipeline.protocol import random_rotations
 
 CORE = os.path.join(os.path.dirname(__file__), "..", "pipeline", "core")
-
-
-def rotations(rng, n):
-    q = rng.normal(size=(n, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q.T
-    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-                     2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                     2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1).reshape(n, 3, 3)
 
 
 def noiseless(target, M, rng, rmin=0.5, rmax=30.0):
     """Random attitude, range in [rmin, rmax], direction within ~60 deg of the optical axis; 4..8 seen."""
     P = target.positions
     n = len(P)
-    R = rotations(rng, M)
+    R = random_rotations(M, rng)
     d = rng.normal(size=(M, 3))
     d[:, 2] = np.abs(d[:, 2]) + 1.5
     d /= np.linalg.norm(d, axis=1, keepdims=True)
