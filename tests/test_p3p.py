@@ -430,3 +430,167 @@ def test_random_input_never_gives_garbage(backend):
         assert np.all(depth > 0)
         scale = np.linalg.norm(pv - pv[:, :1], axis=-1).max(-1)
         assert np.max(np.linalg.norm(X - depth[..., None] * fv, axis=-1).max(-1) / scale) < 1e-6
+
+
+# ---------------------------------------------------------------------------
+# hardening findings (issue #6): no garbage ever leaves the solver
+
+
+CORPUS_CORE = os.path.join(ROOT, "tests", "corpus", "core")
+P3P_CORPUS = sorted(f for f in os.listdir(CORPUS_CORE) if f.startswith("p3p-")) if os.path.isdir(CORPUS_CORE) else []
+
+
+def _decode_fuzz_input(path):
+    """The P3P part of a tests/fuzz/core_fuzz.c input: doubles from byte 8 (native order, missing bytes 0),
+    D[0..8] bearings, D[9..17] points, D[18] a, D[19] b."""
+    data = open(path, "rb").read()
+    buf = (data + bytes(8 + 8 * 20))[: 8 + 8 * 20]
+    D = np.frombuffer(buf[8:], dtype=np.float64)
+    return D[:9].reshape(3, 3).copy(), D[9:18].reshape(3, 3).copy(), float(D[18]), float(D[19])
+
+
+def _all_variants(f, P, a, b, backend):
+    with np.errstate(all="ignore"):
+        return {"kneip": p3p.kneip(f, P, backend=backend),
+                "kneip_normalized": p3p.kneip_normalized(f, P, backend=backend),
+                "kneip_orthogonal": p3p.kneip_orthogonal(f, a, b, backend=backend),
+                "kneip_square": p3p.kneip_square(f, a, backend=backend)}
+
+
+def _assert_invariants(R, t, n, what):
+    """The fuzz harness's contract: counts 0..4, every returned R orthonormal to 1e-9 with det +1, R and t
+    finite; unused slots NaN."""
+    n = np.asarray(n)
+    R = R.reshape((-1, 4, 3, 3))
+    t = t.reshape((-1, 4, 3))
+    n = n.reshape(-1)
+    assert np.all((n >= 0) & (n <= 4)), what
+    slot = np.arange(4)[None] < n[:, None]
+    Rv, tv = R[slot], t[slot]
+    assert np.all(np.isfinite(Rv)) and np.all(np.isfinite(tv)), what
+    assert np.all(np.isnan(R[~slot])) and np.all(np.isnan(t[~slot])), what
+    if len(Rv):
+        e = np.abs(Rv @ np.swapaxes(Rv, -1, -2) - np.eye(3)).max()
+        assert e <= 1e-9, (what, e)
+        assert np.abs(np.linalg.det(Rv) - 1.0).max() <= 1e-8, what
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("name", P3P_CORPUS)
+def test_hardening_corpus_replay(name, backend):
+    """tests/corpus/core/p3p-*.bin (found by the C fuzzer: rotations up to 1e9 off orthonormal, an infinite t)
+    now give proper poses or none, in both backends."""
+    f, P, a, b = _decode_fuzz_input(os.path.join(CORPUS_CORE, name))
+    out = _all_variants(f, P, a, b, backend)
+    for variant, (R, t, n) in out.items():
+        _assert_invariants(R, t, n, f"{name} {variant} {backend}")
+    if "near-collinear" in name:  # thinness 3.6e-10 <= THIN_TOL: degenerate, refused up front
+        assert out["kneip"][2] == 0 and out["kneip_normalized"][2] == 0
+    if "a-1e308" in name:  # a > SIZE_MAX: refused up front (t would overflow)
+        assert out["kneip_square"][2] == 0 and out["kneip_orthogonal"][2] == 0
+    if "nonunit" in name:  # |f3|^2 - 1 = -2e-10, renormalised: every variant solves it, poses on the rays
+        fu = f / np.linalg.norm(f, axis=1, keepdims=True)
+        canon = {"kneip_orthogonal": np.array([[0, 0, 0], [a, 0, 0], [a, b, 0]]),
+                 "kneip_square": np.array([[0, 0, 0], [a, 0, 0], [a, a, 0]])}
+        for variant, (R, t, n) in out.items():
+            assert n >= 1, variant
+            pts = canon.get(variant, P)
+            for i in range(n):
+                X = pts @ R[i].T + t[i]
+                assert np.abs(X / np.linalg.norm(X, axis=1, keepdims=True) - fu).max() < 1e-12, variant
+
+
+def _hard_problems(N, seed):
+    """Problems in the spirit of tests/fuzz/core_fuzz_main.c's valid ones: random triangles or canonical
+    right-angle triples over 5 decades of scale, near-collinear points (offsets 1e-14..1e-2 of the size),
+    very near / very far (narrow fields), bearings off unit length within the 1e-6 tolerance."""
+    rng = np.random.default_rng(seed)
+    scale = 10.0 ** rng.uniform(-3, 2, N)
+    a = scale * 10.0 ** rng.uniform(-1, 1, N)
+    b = np.where(rng.random(N) < 0.75, scale * 10.0 ** rng.uniform(-1, 1, N), a)
+    canon = np.zeros((N, 3, 3))
+    canon[:, 1, 0] = canon[:, 2, 0] = a
+    canon[:, 2, 1] = b
+    P = np.where((rng.random(N) < 0.5)[:, None, None], canon, scale[:, None, None] * rng.uniform(-1, 1, (N, 3, 3)))
+    thin = rng.random(N) < 0.25
+    off = scale * 10.0 ** rng.uniform(-14, -2, N)
+    P[thin, 2] = 0.5 * (P[thin, 0] + P[thin, 1]) + off[thin, None] * rng.normal(size=(thin.sum(), 3))
+    R = protocol.random_rotations(N, rng)
+    t = scale[:, None] * np.stack([rng.uniform(-2, 2, N), rng.uniform(-2, 2, N), rng.uniform(2, 100, N)], 1)
+    far = rng.random(N) < 0.25
+    t[far, 2] = scale[far] * 10.0 ** rng.uniform(-3, 6, far.sum())
+    X = np.einsum("nij,nkj->nki", R, P) + t[:, None]
+    f = X / np.linalg.norm(X, axis=-1, keepdims=True)
+    nonunit = rng.random(N) < 0.25
+    f[nonunit] *= 1.0 + rng.uniform(-4e-7, 4e-7, (nonunit.sum(), 3, 1))
+    return f, P, a, b
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_hard_problems_never_give_garbage(backend):
+    """Narrow fields, near-degenerate triangles, non-unit bearings: whatever is returned meets the fuzz
+    harness's contract exactly (1e-9), and most problems still get a pose."""
+    f, P, a, b = _hard_problems(20000, seed=31)
+    out = _all_variants(f, P, a, b, backend)
+    for variant, (R, t, n) in out.items():
+        _assert_invariants(R, t, n, f"{variant} {backend}")
+    assert np.mean(out["kneip"][2] > 0) > 0.5
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_in_tolerance_bearings_are_renormalised(backend):
+    """Bearings off unit length by up to 4e-7 give the same poses as the unit ones (to 1e-12)."""
+    tr = protocol.thesis_trials(3000, 3.0, seed=21)
+    f = tr["bearings"]
+    g = f * (1.0 + np.random.default_rng(22).uniform(-4e-7, 4e-7, (len(f), 3, 1)))
+    for variant in ("kneip", "kneip_orthogonal"):
+        R0, t0, n0 = solve(variant, f, 3.0, backend)
+        R1, t1, n1 = solve(variant, g, 3.0, backend)
+        np.testing.assert_array_equal(n0, n1)
+        ok = ~np.isnan(R0)
+        assert np.max(np.abs(R0[ok] - R1[ok])) < 1e-12
+        okt = ~np.isnan(t0)
+        assert np.max(np.abs(t0[okt] - t1[okt]) / np.maximum(1.0, np.abs(t0[okt]))) < 1e-12
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_degeneracy_tests_are_scale_invariant(backend):
+    """Thin triangles (2 area / longest side^2 <= 1e-6) are refused at every scale, sizes outside
+    [1e-64, 1e64] are refused, and within them a scaled problem gives the scaled answer."""
+    tr = protocol.thesis_trials(200, 1.0, seed=23)
+    f = tr["bearings"]
+    R1, t1, n1 = p3p.kneip(f, protocol.rectangle(1.0)[:3], backend=backend)
+    assert np.all(n1 >= 1)
+    for s in (1e-60, 1e-20, 1e20, 1e60):
+        Rs, ts, ns = p3p.kneip(f, s * protocol.rectangle(1.0)[:3], backend=backend)
+        np.testing.assert_array_equal(ns, n1)
+        ok = ~np.isnan(R1)
+        assert np.max(np.abs(Rs[ok] - R1[ok])) < 1e-12
+        assert np.nanmax(np.abs(ts / s - t1)) < 1e-9
+        Ro, to, no = p3p.kneip_orthogonal(f, s, s, backend=backend)
+        np.testing.assert_array_equal(no, n1)
+        assert np.nanmax(np.abs(to / s - t1)) < 1e-9
+    for s in (1e-66, 1e66):
+        _assert_none(*p3p.kneip(f, s * protocol.rectangle(1.0)[:3], backend=backend))
+        _assert_none(*p3p.kneip_normalized(f, s * protocol.rectangle(1.0)[:3], backend=backend))
+        _assert_none(*p3p.kneip_orthogonal(f, s, s, backend=backend))
+        _assert_none(*p3p.kneip_square(f, s, backend=backend))
+    f0 = f[0]
+    for s in (1e-30, 1.0, 1e30):
+        thin = s * np.array([[0.0, 0, 0], [1.0, 0, 0], [0.5, 5e-7, 0]])  # 2 area / side^2 = 5e-7
+        coincident = s * np.array([[0.0, 0, 0], [1e-7, 0, 0], [0.5, 0.5, 0]])  # P1, P2 1e-7 apart
+        fat = s * np.array([[0.0, 0, 0], [1.0, 0, 0], [0.5, 5e-6, 0]])
+        _assert_none(*p3p.kneip(f0, thin, backend=backend))
+        _assert_none(*p3p.kneip(f0, coincident, backend=backend))
+        _assert_invariants(*p3p.kneip(f0, fat, backend=backend), "fat")
+        for u in (1e-7, 1e7):
+            _assert_none(*p3p.kneip_orthogonal(f0, s, s * u, backend=backend))
+    # just inside: u = 1e-5 (a 1 x 1e-5 right triangle seen from close by) is solved
+    u = 1e-5
+    rng = np.random.default_rng(24)
+    Rt = protocol.random_rotations(50, rng)
+    tt = np.stack([rng.uniform(-0.5, 0.5, 50), rng.uniform(-0.5, 0.5, 50), rng.uniform(1.0, 3.0, 50)], 1)
+    X = np.einsum("nij,kj->nki", Rt, protocol.rectangle(u)[:3]) + tt[:, None]
+    Ru, tu, nu = p3p.kneip_orthogonal(X / np.linalg.norm(X, axis=-1, keepdims=True), 1.0, u, backend=backend)
+    _assert_invariants(Ru, tu, nu, "u=1e-5")
+    assert np.mean(nu >= 1) > 0.9
