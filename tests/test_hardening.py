@@ -356,11 +356,12 @@ def test_core_fuzz_smoke_olae_and_pose_invariants(c_smoke):
     assert not bad, bad
 
 
-@pytest.mark.xfail(strict=True, reason="finding (issue #6, reported to the P3P owner): the P3P entry points return "
-                   "rotations far from orthonormal (up to |R R^T - I| ~ 1e9) for near-collinear points, narrow-field "
-                   "small targets and bearings non-unit within the 1e-6 tolerance, and an infinite translation for "
-                   "a = 1e308 (square); repros in tests/corpus/core/p3p-*.bin")
 def test_core_fuzz_smoke_p3p_invariants(c_smoke):
+    """Every P3P variant: count in 0..4, each R orthonormal to 1e-9 with det +1, R and t finite.
+
+    Regression (finding of issue #6, fixed in pipeline/core/p3p.c 6ba9601): rotations up to
+    |R R^T - I| ~ 1e9 for near-collinear points, ~1e-6 for narrow-field small targets and bearings
+    non-unit within the 1e-6 tolerance, an infinite t for a = 1e308 (tests/corpus/core/p3p-*.bin)."""
     _, violations, _ = c_smoke
     bad = {k: v for k, v in violations.items() if k[0].startswith("op_p3p")}
     assert not bad, bad
