@@ -235,10 +235,15 @@ def _valid_bearings(f):
     return ok & (np.abs(det) > DET_TOL), f
 
 
-def _accept_pose(ex, ey, t):
-    """Final check: ``|ex.ex - 1| + |ey.ey - 1| + |ex.ey| <= ORTHO_TOL`` and ``t`` finite (NaN fails)."""
+def _accept_pose(ex, ey, t, canonical=False):
+    """Final check: ``|ex.ex - 1| + |ey.ey - 1| + |ex.ey| <= ORTHO_TOL`` and ``t`` finite (NaN fails).
+
+    ``t * 0`` is NaN for inf and NaN; the canonical solvers test ``(t0 + t1 + t2) * 0``
+    (one multiplication; their ``|t|`` stays below 1e77, see p3p.c), as the C core.
+    """
     s = np.abs(_dot(ex, ex) - 1.0) + np.abs(_dot(ey, ey) - 1.0) + np.abs(_dot(ex, ey))
-    return s + np.sum(t * 0.0, axis=-1) <= ORTHO_TOL
+    tf = np.sum(t, axis=-1) * 0.0 if canonical else np.sum(t * 0.0, axis=-1)
+    return s + tf <= ORTHO_TOL
 
 
 def _tau_frame(f):
@@ -548,7 +553,7 @@ def _orthogonal_numpy(f, a, b):
     ez = np.cross(ex, ey)
     R = np.stack([ex, ey, ez], axis=-1)
     t = X[:, :, 0] * a[:, None, None]
-    return _pack(R, t, okc & _accept_pose(ex, ey, t))
+    return _pack(R, t, okc & _accept_pose(ex, ey, t, canonical=True))
 
 
 _NUMPY = {

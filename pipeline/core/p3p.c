@@ -156,14 +156,6 @@ static inline const double *op_tau_frame(const double f[9], double fn[9], op_tau
     return op_tau_unit(f, T) ? f : 0;
 }
 
-/* Step 7: |ex.ex - 1| + |ey.ey - 1| + |ex.ey| <= OP_ORTHO_TOL and t finite
- * (t * 0 is NaN for inf and NaN); NaN anywhere fails. */
-static inline int op_accept_pose(const double ex[3], const double ey[3], const double t[3])
-{
-    const double xx = op_dot(ex, ex), yy = op_dot(ey, ey), xy = op_dot(ex, ey);
-    return fabs(xx - 1.0) + fabs(yy - 1.0) + fabs(xy) + (t[0] * 0.0 + t[1] * 0.0 + t[2] * 0.0) <= OP_ORTHO_TOL;
-}
-
 /* Cardano's y - Pt / y with y = cbrt(x), x >= 0: the bit estimate, one Halley
  * step y1, and the second Halley step y = y1 N / M (N = rho + 2, M = 2 rho + 1,
  * rho = y1^3 / x) folded with the division by y:
@@ -476,7 +468,7 @@ static int op_pose_general(const double f[9], const double l[3], const op_genera
     t1 = scale * X1 - (Rl[3] * P1[0] + Rl[4] * P1[1] + Rl[5] * P1[2]);
     t2 = scale * X2 - (Rl[6] * P1[0] + Rl[7] * P1[1] + Rl[8] * P1[2]);
     {
-        /* step 7, as op_accept_pose */
+        /* step 7: |ex.ex - 1| + |ey.ey - 1| + |ex.ey| and t finite (t * 0 is NaN for inf, NaN) */
         const double xx = ex0 * ex0 + ex1 * ex1 + ex2 * ex2, yy = ey0 * ey0 + ey1 * ey1 + ey2 * ey2,
                      xy = ex0 * ey0 + ex1 * ey1 + ex2 * ey2;
         if (!(fabs(xx - 1.0) + fabs(yy - 1.0) + fabs(xy) + (t0 * 0.0 + t1 * 0.0 + t2 * 0.0) <= OP_ORTHO_TOL))
@@ -571,10 +563,12 @@ static inline int op_pose_canonical(const double f[9], const double l[3], double
     const double ex0 = Y0 - X0, ex1 = Y1 - X1, ex2 = Y2 - X2;
     const double ey0 = (l3 * f[6] - Y0) * inv_u, ey1 = (l3 * f[7] - Y1) * inv_u, ey2 = (l3 * f[8] - Y2) * inv_u;
     const double t0 = a * X0, t1 = a * X1, t2 = a * X2;
-    /* step 7, as op_accept_pose */
+    /* step 7, as in op_pose_general; (t0 + t1 + t2) * 0 cannot overflow here:
+     * a <= 1e64 and an accepted depth is below about 1e12 a (the det test
+     * keeps |f_i - f_j|^2 above 1e-24), so |t| < 1e77 */
     const double xx = ex0 * ex0 + ex1 * ex1 + ex2 * ex2, yy = ey0 * ey0 + ey1 * ey1 + ey2 * ey2,
                  xy = ex0 * ey0 + ex1 * ey1 + ex2 * ey2;
-    if (!(fabs(xx - 1.0) + fabs(yy - 1.0) + fabs(xy) + (t0 * 0.0 + t1 * 0.0 + t2 * 0.0) <= OP_ORTHO_TOL)) return 0;
+    if (!(fabs(xx - 1.0) + fabs(yy - 1.0) + fabs(xy) + (t0 + t1 + t2) * 0.0 <= OP_ORTHO_TOL)) return 0;
     R[0] = ex0;
     R[1] = ey0;
     R[2] = ex1 * ey2 - ex2 * ey1;
