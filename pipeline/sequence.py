@@ -114,7 +114,10 @@ def read_image(path: str):
         return None, "truncated PNG (no IEND chunk)"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        try:
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        except cv2.error:  # e.g. a header claiming more pixels than OpenCV will allocate
+            return None, "not a decodable image (header beyond OpenCV's image size limit)"
     if img is None or img.size == 0:
         return None, "not a decodable image (corrupt or unsupported)"
     if img.ndim == 3:

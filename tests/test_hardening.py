@@ -114,10 +114,7 @@ def _corpus_files():
 
 
 #: corpus inputs that still show a finding in a file this suite does not own (strict xfail: fix -> XPASS -> drop here)
-KNOWN_FINDINGS = {
-    "image/ihdr-65535x65535-rgba16.png": "finding: pipeline.sequence.read_image lets cv2.error (CV_IO_MAX_IMAGE_PIXELS "
-                                         "assertion) escape for a PNG whose header claims 65535x65535 pixels",
-}
+KNOWN_FINDINGS: dict = {}  # corpus files of open findings (strict xfail); none open
 
 
 def _load_extra_readers():
@@ -147,32 +144,16 @@ def test_mutation_fuzz_smoke_later_readers(name, iterations, tmp_path):
     _load_extra_readers()
     if name not in rf.READERS:
         pytest.skip(f"reader {name!r} not available")
-    import extra_readers
-
     hostile = rf.special_inputs(name)
-    if name == "image":  # that one is a known finding: strict xfail below
-        hostile = [h for h in hostile if h != extra_readers.hostile_pngs()[6]]
     stats = rf.fuzz(name, iterations, seed=6, workdir=str(tmp_path), extra_inputs=hostile)
     assert stats.accepted > 0 and stats.rejected > 0
     assert not stats.findings, "\n\n".join(f"{d[:100]!r}\n{v.detail}" for d, v in stats.findings[:3])
 
 
-def test_gray_reader_refuses_a_header_claiming_huge_dimensions(tmp_path):
-    """Regression: calib.boards.read_gray let cv2.error escape here (fixed there: it returns None)."""
-    _load_extra_readers()
-    if "gray" not in rf.READERS:
-        pytest.skip("calib.boards not available")
-    import extra_readers
-
-    v = rf.run_one("gray", extra_readers.hostile_pngs()[6], str(tmp_path))
-    assert v.status == "rejected", v.detail
-
-
-@pytest.mark.parametrize("name", ["image"])  # "gray": fixed in calib.boards.read_gray (returns None), test above
-@pytest.mark.xfail(strict=True, reason="finding: cv2.imdecode / cv2.imread raise cv2.error (not ValueError/OSError: "
-                   "a traceback in the CLI) on a PNG header claiming more than 2**30 pixels; pipeline/sequence.py "
-                   "read_image and calib/boards.py read_gray should catch cv2.error and refuse the frame")
+@pytest.mark.parametrize("name", ["gray", "image"])
 def test_image_readers_refuse_a_header_claiming_huge_dimensions(name, tmp_path):
+    """Regression: cv2.imdecode raised cv2.error (a traceback in the CLI) on a PNG header claiming
+    65535x65535 pixels; calib.boards.read_gray and pipeline.sequence.read_image now refuse the file."""
     _load_extra_readers()
     if name not in rf.READERS:
         pytest.skip(f"reader {name!r} not available")
