@@ -266,6 +266,29 @@ FRAME_FIELDS = ["frame", "status", "time_us", "blobs", "labelled", "ids", "tripl
                 "name"]
 
 
+#: frames.csv columns that hold text; every other column is a number (empty: NaN)
+TEXT_FIELDS = {"status", "ids", "triple", "method", "ap3p_status", "name"}
+
+
+def read_frames_csv(path: str) -> list[dict]:
+    """Rows of a frames.csv as dicts: ``frame`` int, text columns str, the rest float (NaN if empty)."""
+    rows = []
+    with open(path, newline="") as fh:
+        for rec in csv.DictReader(fh):
+            row: dict = {}
+            for k, v in rec.items():
+                if k is None:
+                    continue
+                if k in TEXT_FIELDS:
+                    row[k] = v or ""
+                elif k == "frame":
+                    row[k] = int(v)
+                else:
+                    row[k] = float(v) if v not in ("", None) else float("nan")
+            rows.append(row)
+    return rows
+
+
 class Writers:
     """Line-oriented outputs, flushed after every frame."""
 

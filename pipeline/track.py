@@ -33,6 +33,7 @@ of AP3P could do with those points).
 from __future__ import annotations
 
 import argparse
+import array
 import itertools
 import os
 import sys
@@ -474,7 +475,7 @@ def add_parser(subparsers) -> None:
 
 def run_track(args) -> int:
     from .errors import UserError
-    from .sequence import Writers, make_plots, open_source, read_emitters_csv, write_report
+    from .sequence import Writers, make_plots, open_source, read_emitters_csv, read_frames_csv, write_report
 
     import cv2
 
@@ -495,8 +496,10 @@ def run_track(args) -> int:
     if args.overlay:
         os.makedirs(os.path.join(out, "overlay"), exist_ok=True)
     writers = Writers(out)
-    rows: list[dict] = []
-    stats = dict(lab_checked=0, lab_right=0, cerr=[])
+    # per-frame rows live in frames.csv, not in memory: the report re-reads them, so a long run's
+    # memory stays flat (the soak of issue #6 saw 0.7 MB per 1000 frames from a list of row dicts)
+    n_posed = 0
+    stats = dict(lab_checked=0, lab_right=0, cerr=array.array("d"))
     n_total = len(seq) if not args.max_frames else min(len(seq), args.max_frames)
     try:
         from tqdm import tqdm
@@ -517,7 +520,7 @@ def run_track(args) -> int:
                 print(f"orthopose track: warning: frame {k} ({fr.name}) skipped: {fr.error}", file=sys.stderr)
                 row["status"] = "unreadable"
                 tracker.reset()
-                _finish_row(writers, rows, row, bar)
+                _finish_row(writers, row, bar)
                 continue
             h, w = fr.image.shape[:2]
             if (w, h) != (cam.width, cam.height):
@@ -528,7 +531,7 @@ def run_track(args) -> int:
                       "skipped", file=sys.stderr)
                 row["status"] = "size_mismatch"
                 tracker.reset()
-                _finish_row(writers, rows, row, bar)
+                _finish_row(writers, row, bar)
                 continue
             checked_size = True
             if args.no_tracking:
@@ -570,19 +573,19 @@ def run_track(args) -> int:
                 stats["lab_checked"] += 1
                 stats["lab_right"] += bool(right)
             writers.frame(row, pose, ap, ts, dets)
-            rows.append(row)
+            n_posed += row["status"] in ("ok", "ambiguous")
             if args.overlay:
                 _overlay(out, k, fr.image, cam, tgt, r, dets, pose, ap)
             if bar:
                 bar.update(1)
-                bar.set_postfix_str(f"poses {sum(x['status'] in ('ok', 'ambiguous') for x in rows)}", refresh=False)
+                bar.set_postfix_str(f"poses {n_posed}", refresh=False)
     except KeyboardInterrupt:
         interrupted = True
     finally:
         if bar:
             bar.close()
         writers.close()
-        report = _report(seq, args, rows, stats, out, interrupted)
+        report = _report(seq, args, read_frames_csv(os.path.join(out, "frames.csv")), stats, out, interrupted)
         write_report(out, report)
     _summary(report, out)
     if interrupted:
@@ -605,9 +608,8 @@ def _process_repeated(tracker: Tracker, image, k: int, n: int) -> FrameResult:
     return r
 
 
-def _finish_row(writers, rows, row, bar):
+def _finish_row(writers, row, bar):
     writers.frame(row)
-    rows.append(row)
     if bar:
         bar.update(1)
 
