@@ -191,12 +191,31 @@ def _edges(name, *values):
     return np.stack([np.broadcast_to(a, shape) for a in arrs], axis=-1)
 
 
+def _single_problem(bearings, backend, *edges):
+    """True for one float64 C-contiguous (3, 3) problem with scalar edges on the C backend.
+
+    That case skips the broadcasting machinery, which costs ~20x the solve itself.
+    """
+    return (backend == "c" and type(bearings) is np.ndarray and bearings.shape == (3, 3)
+            and bearings.dtype == np.float64 and bearings.flags.c_contiguous
+            and all(type(e) is float for e in edges))
+
+
+def _solve_single(variant, bearings, edges):
+    from . import _core
+
+    R, t, n = _core.p3p_batch(variant, bearings.reshape(1, 9), np.array([edges]))
+    return R[0], t[0], n.reshape(())
+
+
 def kneip_orthogonal(bearings, a, b, backend="c"):
     """Kneip P3P tailored to ``P1=(0,0,0), P2=(a,0,0), P3=(a,b,0)`` (thesis ch. IV.C).
 
     ``a``, ``b`` (metres, > 0) scalars or arrays broadcasting with the batch.
     The pose maps that canonical frame into the camera.
     """
+    if _single_problem(bearings, backend, a, b):
+        return _solve_single("kneip_orthogonal", bearings, (a, b))
     f = _as_triplets(bearings, "bearings")
     ab = _edges("a, b", a, b)
     return _run("kneip_orthogonal", f, ab, (2,), backend)
@@ -204,6 +223,8 @@ def kneip_orthogonal(bearings, a, b, backend="c"):
 
 def kneip_square(bearings, a, backend="c"):
     """Kneip P3P tailored to the square ``P1=(0,0,0), P2=(a,0,0), P3=(a,a,0)`` (ch. IV.D)."""
+    if _single_problem(bearings, backend, a):
+        return _solve_single("kneip_square", bearings, (a,))
     f = _as_triplets(bearings, "bearings")
     aa = _edges("a", a)
     return _run("kneip_square", f, aa, (1,), backend)

@@ -594,3 +594,18 @@ def test_degeneracy_tests_are_scale_invariant(backend):
     Ru, tu, nu = p3p.kneip_orthogonal(X / np.linalg.norm(X, axis=-1, keepdims=True), 1.0, u, backend=backend)
     _assert_invariants(Ru, tu, nu, "u=1e-5")
     assert np.mean(nu >= 1) > 0.9
+
+
+def test_single_problem_fast_path_equals_the_batch_path():
+    # one (3, 3) float64 problem with float edges skips the broadcasting: same answers, same shapes
+    d = protocol.thesis_trials(300, 3.0, 11)
+    for f in d["bearings"]:
+        f = np.ascontiguousarray(f)
+        for single, batch in ((p3p.kneip_orthogonal(f, 1.0, 3.0), p3p.kneip_orthogonal(f[None], 1.0, 3.0)),
+                              (p3p.kneip_square(f, 1.0), p3p.kneip_square(f[None], 1.0))):
+            assert single[0].shape == (4, 3, 3) and single[1].shape == (4, 3) and single[2].shape == ()
+            np.testing.assert_array_equal(single[0], batch[0][0])
+            np.testing.assert_array_equal(single[1], batch[1][0])
+            assert single[2] == batch[2][0]
+    bad = np.full((3, 3), np.nan)
+    assert p3p.kneip_orthogonal(bad, 1.0, 3.0)[2] == 0 and p3p.kneip_orthogonal(np.eye(3), -1.0, 3.0)[2] == 0
