@@ -143,6 +143,21 @@ static PyArrayObject *op_olae_array(PyObject *obj, int min_nd, int ntail, const 
     return arr;
 }
 
+/* The optional prior rotation of the OLAE entry points: None, or (M, 3, 3) matching the batch. */
+static int olae_prior_arg(PyObject *po, npy_intp M, PyArrayObject **out)
+{
+    static const npy_intp tail33[2] = {3, 3};
+    *out = NULL;
+    if (po == Py_None) return 1;
+    *out = op_olae_array(po, 3, 2, tail33, "prior");
+    if (!*out) return 0;
+    if (PyArray_NDIM(*out) != 3 || PyArray_DIM(*out, 0) != M) {
+        PyErr_SetString(PyExc_ValueError, "prior must be (M, 3, 3)");
+        return 0;
+    }
+    return 1;
+}
+
 PyDoc_STRVAR(core_olae_doc,
 "olae(body (M,N,3), cam (M,N,3), weights (M,N) or None, prior (M,3,3) or None) -> (R (M,3,3), t (M,3))\n\n"
 "General OLAE per problem; failed problems are NaN.");
@@ -151,7 +166,7 @@ static PyObject *core_olae(PyObject *self, PyObject *args)
 {
     PyObject *bo, *co, *wo, *po;
     PyArrayObject *ba = NULL, *ca = NULL, *wa = NULL, *pa = NULL, *Ra = NULL, *ta = NULL;
-    npy_intp tailn3[2] = {-1, 3}, tail33[2] = {3, 3}, dims[3];
+    npy_intp tailn3[2] = {-1, 3}, dims[3];
     (void)self;
     if (!PyArg_ParseTuple(args, "OOOO", &bo, &co, &wo, &po)) return NULL;
     ba = op_olae_array(bo, 3, 2, tailn3, "body");
@@ -170,14 +185,7 @@ static PyObject *core_olae(PyObject *self, PyObject *args)
             goto fail;
         }
     }
-    if (po != Py_None) {
-        pa = op_olae_array(po, 3, 2, tail33, "prior");
-        if (!pa) goto fail;
-        if (PyArray_NDIM(pa) != 3 || PyArray_DIM(pa, 0) != PyArray_DIM(ba, 0)) {
-            PyErr_SetString(PyExc_ValueError, "prior must be (M, 3, 3)");
-            goto fail;
-        }
-    }
+    if (!olae_prior_arg(po, PyArray_DIM(ba, 0), &pa)) goto fail;
     dims[0] = PyArray_DIM(ba, 0);
     dims[1] = 3;
     dims[2] = 3;
@@ -256,7 +264,7 @@ static PyObject *core_olae_tailored(PyObject *self, PyObject *args)
     PyObject *co, *po;
     Py_buffer tb;
     PyArrayObject *ca = NULL, *pa = NULL, *Ra = NULL, *ta = NULL;
-    npy_intp tailn3[2] = {-1, 3}, tail33[2] = {3, 3}, dims[3];
+    npy_intp tailn3[2] = {-1, 3}, dims[3];
     op_olae_target tg;
     (void)self;
     if (!PyArg_ParseTuple(args, "y*OO", &tb, &co, &po)) return NULL;
@@ -273,14 +281,7 @@ static PyObject *core_olae_tailored(PyObject *self, PyObject *args)
         PyErr_SetString(PyExc_ValueError, "cam must be (M, N, 3) with the target's N");
         goto fail;
     }
-    if (po != Py_None) {
-        pa = op_olae_array(po, 3, 2, tail33, "prior");
-        if (!pa) goto fail;
-        if (PyArray_NDIM(pa) != 3 || PyArray_DIM(pa, 0) != PyArray_DIM(ca, 0)) {
-            PyErr_SetString(PyExc_ValueError, "prior must be (M, 3, 3)");
-            goto fail;
-        }
-    }
+    if (!olae_prior_arg(po, PyArray_DIM(ca, 0), &pa)) goto fail;
     dims[0] = PyArray_DIM(ca, 0);
     dims[1] = 3;
     dims[2] = 3;
