@@ -695,6 +695,11 @@ def _summary(r: dict, out: str) -> None:
         f"{f(a.get('median_trans_err_rel'), '.5f'):>14s}",
         f"  {'SPEED score':28s}{f(r.get('speed_score'), '.5f'):>14s}{f(a.get('speed_score'), '.5f'):>14s}",
     ]
+    n_amb = r["status"].get("ambiguous", 0)
+    if n_amb:
+        lines.append(f"  note: {n_amb} frame(s) 'ambiguous': without identity codes this target is symmetric, so "
+                     "its pose is known only up to that symmetry; give emitters colour or blink codes in the "
+                     "target YAML (see data/sample/make_sample.sh)")
     if r.get("label_accuracy"):
         la = r["label_accuracy"]
         lines.append(f"  labels vs emitters.csv: {la['frames_all_right']}/{la['frames_checked']} frames all right, "
