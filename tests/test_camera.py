@@ -176,3 +176,28 @@ def test_reads_opencv_nd_matrix_entries(tmp_path):
     assert "opencv-nd-matrix" in open(p).read()
     cam = load_camera(p)
     np.testing.assert_array_equal(cam.extra["per_view_reprojection_errors"], [0.1, 0.2, 0.3])
+
+
+def test_c_undistortion_on_hostile_input_returns_exact_inverses_or_nan():
+    from pipeline import _core
+
+    rng = np.random.default_rng(7)
+    specials = np.array([0.0, -0.0, 1e-310, 1e-300, 1.0, -1.0, 1e3, 1e150, 1e308, np.inf, -np.inf, np.nan])
+    xy = np.concatenate([rng.normal(scale=2.0, size=(4000, 2)),
+                         rng.choice(specials, size=(2000, 2)),
+                         rng.normal(size=(1000, 2)) * 10.0 ** rng.integers(-300, 300, size=(1000, 1))])
+    for _ in range(40):
+        k = rng.normal(scale=rng.choice([0.01, 0.3, 3.0, 1e3]), size=8)
+        k[rng.random(8) < 0.2] = rng.choice(specials)
+        out, ok = _core.undistort(k, xy)
+        assert out.shape == xy.shape and ok.dtype == bool
+        assert np.isnan(out[~ok]).all()
+        good = out[ok]
+        if good.size:
+            cam = Camera(np.eye(3), np.zeros(8), 10, 10, model="rational")
+            cam.dist = k  # the forward model of the same coefficients (validation bypassed on purpose)
+            fwd = cam.distort_normalized(good)
+            scale = np.maximum(1.0, np.abs(xy[ok]))
+            assert np.all(np.abs(fwd - xy[ok]) <= 1e-9 * scale)
+    with pytest.raises(ValueError, match="8 values"):
+        _core.undistort(np.zeros(5), xy)
