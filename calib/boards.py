@@ -290,19 +290,16 @@ def _refine(gray, pts, wins):
 
 
 def read_gray(path: str):
-    """Read an image as 8-bit grey; None if it cannot be read."""
+    """Read an image as 8-bit grey; None if it cannot be read (the tracker's reader, then grey)."""
     import cv2
 
-    try:
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    except cv2.error:  # e.g. a header claiming more pixels than CV_IO_MAX_IMAGE_PIXELS
+    from pipeline.sequence import read_image
+
+    img, _ = read_image(str(path))
+    if img is None:
         return None
-    if img is None or img.size == 0:
-        return None
-    if img.ndim == 3 and img.shape[2] == 1:
-        img = img[:, :, 0]
-    elif img.ndim == 3 and img.shape[2] in (3, 4):
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
     if img.ndim != 2:
         return None
     if img.dtype != np.uint8:

@@ -112,12 +112,17 @@ def read_image(path: str):
         return None, "empty file"
     if data[:8] == b"\x89PNG\r\n\x1a\n" and b"IEND" not in data[-16:]:
         return None, "truncated PNG (no IEND chunk)"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        try:
+    # OpenCV logs its own complaints about a bad file; the caller reports the reason returned here
+    log_level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
             img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-        except cv2.error:  # e.g. a header claiming more pixels than OpenCV will allocate
-            return None, "not a decodable image (header beyond OpenCV's image size limit)"
+    except cv2.error:  # e.g. a header claiming more pixels than OpenCV will allocate
+        return None, "not a decodable image (header beyond OpenCV's image size limit)"
+    finally:
+        cv2.utils.logging.setLogLevel(log_level)
     if img is None or img.size == 0:
         return None, "not a decodable image (corrupt or unsupported)"
     if img.ndim == 3:
