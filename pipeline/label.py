@@ -384,35 +384,12 @@ def _oriented_triples(target: Target):
 
 
 def _p3p(bearings: np.ndarray, a: float, b: float):
-    """Batched tailored P3P; falls back on OpenCV (slow, a loop) until pipeline.p3p exists."""
-    try:
-        from . import p3p
-    except ImportError:
-        p3p = None
-    if p3p is not None:
-        square = abs(a - b) <= 1e-12 * max(a, b)
-        for backend in ("c", "numpy"):  # the NumPy reference while the C core is being rebuilt
-            try:
-                if square:
-                    return p3p.kneip_square(bearings, a, backend=backend)
-                return p3p.kneip_orthogonal(bearings, a, b, backend=backend)
-            except AttributeError:
-                continue
-    import cv2
+    """Batched tailored P3P of one right-angle triple (the square solver when a == b)."""
+    from . import p3p
 
-    T = bearings.shape[0]
-    R = np.full((T, 4, 3, 3), np.nan)
-    t = np.full((T, 4, 3), np.nan)
-    n = np.zeros(T, int)
-    obj = np.array([[0, 0, 0], [a, 0, 0], [a, b, 0]], float)
-    for q in range(T):
-        img = bearings[q, :, :2] / bearings[q, :, 2:3]
-        ok, rv, tv = cv2.solveP3P(obj, img, np.eye(3), None, flags=cv2.SOLVEPNP_AP3P)
-        for s, (r_, t_) in enumerate(zip(rv, tv)):
-            R[q, s] = cv2.Rodrigues(r_)[0]
-            t[q, s] = t_.ravel()
-        n[q] = len(rv)
-    return R, t, n
+    if abs(a - b) <= 1e-12 * max(a, b):
+        return p3p.kneip_square(bearings, a)
+    return p3p.kneip_orthogonal(bearings, a, b)
 
 
 def search(target: Target, camera: Camera, uv: np.ndarray, bearings: np.ndarray,
@@ -490,10 +467,7 @@ def _refine_candidates(target, camera, xy_all, bearings, comp, cands, cfg, frame
         b = np.full((N, 3), np.nan)
         b[m] = bearings[bo[m]]
         if m.sum() >= 4:
-            try:
-                pr = estimate_pose(b, target, gauss_newton=True)
-            except AttributeError:
-                pr = estimate_pose(b, target, gauss_newton=True, backend="numpy")
+            pr = estimate_pose(b, target, gauss_newton=True)
             if not bool(pr.ok):
                 continue
             R, t = np.asarray(pr.R), np.asarray(pr.t)
@@ -516,10 +490,7 @@ def _refine_candidates(target, camera, xy_all, bearings, comp, cands, cfg, frame
                 break
             b = np.full((N, 3), np.nan)
             b[m] = bearings[bo[m]]
-            try:
-                pr = estimate_pose(b, target, gauss_newton=True)
-            except AttributeError:
-                pr = estimate_pose(b, target, gauss_newton=True, backend="numpy")
+            pr = estimate_pose(b, target, gauss_newton=True)
             if not bool(pr.ok):
                 break
             R, t = np.asarray(pr.R), np.asarray(pr.t)

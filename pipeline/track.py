@@ -359,10 +359,7 @@ class Tracker:
             b = np.full((N, 3), np.nan)
             m = blob_of >= 0
             b[m] = bear[blob_of[m]]
-            try:
-                pr = estimate_pose(b, self.target, gauss_newton=cfg.gauss_newton)
-            except AttributeError:  # C core not built yet: the NumPy reference
-                pr = estimate_pose(b, self.target, gauss_newton=cfg.gauss_newton, backend="numpy")
+            pr = estimate_pose(b, self.target, gauss_newton=cfg.gauss_newton)
             if not bool(pr.ok):
                 return FrameResult("rejected", blobs, blob_of, method=method)
             R, t = np.asarray(pr.R), np.asarray(pr.t)
