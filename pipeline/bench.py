@@ -235,14 +235,6 @@ def _per_call_ns(fn, calls: int) -> float:
     return float(np.median(per))
 
 
-def _have_core(name: str) -> bool:
-    try:
-        from . import _core
-    except ImportError:
-        return False
-    return hasattr(_core, name)
-
-
 def machine_info() -> dict:
     info = {"platform": platform.platform(), "machine": platform.machine(), "python": sys.version.split()[0],
             "cores": os.cpu_count()}
@@ -364,25 +356,20 @@ def _hist(err: np.ndarray) -> list[int]:
 def run_accuracy(cfg: Config, prog: Progress) -> dict:
     import cv2
 
+    from . import p3p
     from .protocol import thesis_trials, worst_corner_error
 
-    try:
-        from . import p3p
-    except ImportError:
-        p3p = None
     out = {"protocol": "thesis ch. III.B via pipeline.protocol.thesis_trials; error = worst corner distance "
                        "(side 1), best candidate; miss = no candidate within 1e-6",
            "trials": cfg.trials, "seed": cfg.seed, "rows": [],
            "hist_bins_log10": [float(x) for x in HIST_BINS], "hist": {}}
-    if p3p is None:
-        out["note"] = "pipeline.p3p not available in this build: Kneip rows missing"
 
     for u in (1, 3):
         tr = thesis_trials(cfg.trials, u, seed=cfg.seed + u)
         f, pts, Rt, tt = tr["bearings"], tr["points"], tr["R"], tr["t"]
         front = np.all(f[:, :, 2] > 0, axis=1)
         out.setdefault("front_fraction", {})[str(u)] = float(front.mean())
-        variants = [v for v in P3P_VARIANTS if v != "kneip_square" or u == 1] if p3p else []
+        variants = [v for v in P3P_VARIANTS if v != "kneip_square" or u == 1]
         hist = out["hist"].setdefault(str(u), {})
         for v in variants:
             if v == "kneip":
@@ -479,10 +466,7 @@ def _olae_problems(body: np.ndarray, count: int, seed: int, noise: float = 1e-4)
 def run_time(cfg: Config, prog: Progress) -> dict:
     import cv2
 
-    try:
-        from . import p3p
-    except ImportError:
-        p3p = None
+    from . import p3p
 
     out = {"method": ("ns per solve, clock_gettime(CLOCK_MONOTONIC) around the C loop "
                       "(pipeline._core.bench_p3p / bench_olae); solvers alternated A,B,C,D,A,B,... "
@@ -491,31 +475,25 @@ def run_time(cfg: Config, prog: Progress) -> dict:
                       "(the thread's CPU time, like the thesis's MATLAB cputime; robust to a loaded machine); "
                       "per-round values in report.json. The thesis averaged its ten MATLAB rounds"),
            "rounds": cfg.rounds, "p3p": {}, "olae": {}, "python": {}, "opencv": {}, "poselib": None}
-    have_p3p = _have_core("bench_p3p")
-    have_olae = _have_core("bench_olae")
     for u in (3, 1):
         variants = [v for v in P3P_VARIANTS if v != "kneip_square" or u == 1]
         f, P, _, _ = _p3p_problems(u, max(cfg.batch, 100), seed=cfg.seed + 10 + u)
         res_u = {}
-        if have_p3p:
-            res_u["one_problem"], _ = _time_p3p_c(f[:1], P[:1], u, cfg.p3p_reps_one, cfg.rounds, variants)
-            res_u["one_problem"]["reps"] = cfg.p3p_reps_one
-            prog.step(f"time P3P u={u}: one problem", 4)
-            res_u["100_problems"], _ = _time_p3p_c(f[:100], P[:100], u, cfg.p3p_reps_many, cfg.rounds, variants)
-            res_u["100_problems"]["reps"] = cfg.p3p_reps_many
-            prog.step(f"time P3P u={u}: 100 problems", 8)
-            res_u["batch"], _ = _time_p3p_c(f[:cfg.batch], P[:cfg.batch], u, 1, cfg.rounds, variants)
-            res_u["batch"]["size"] = cfg.batch
-            prog.step(f"time P3P u={u}: batch", 2)
-        else:
-            prog.step("time P3P: no compiled bench_p3p", 14)
+        res_u["one_problem"], _ = _time_p3p_c(f[:1], P[:1], u, cfg.p3p_reps_one, cfg.rounds, variants)
+        res_u["one_problem"]["reps"] = cfg.p3p_reps_one
+        prog.step(f"time P3P u={u}: one problem", 4)
+        res_u["100_problems"], _ = _time_p3p_c(f[:100], P[:100], u, cfg.p3p_reps_many, cfg.rounds, variants)
+        res_u["100_problems"]["reps"] = cfg.p3p_reps_many
+        prog.step(f"time P3P u={u}: 100 problems", 8)
+        res_u["batch"], _ = _time_p3p_c(f[:cfg.batch], P[:cfg.batch], u, 1, cfg.rounds, variants)
+        res_u["batch"]["size"] = cfg.batch
+        prog.step(f"time P3P u={u}: batch", 2)
         out["p3p"][str(u)] = res_u
     # per call from Python, and a batch call from Python
     f, P, _, _ = _p3p_problems(3, max(cfg.batch, 100), seed=cfg.seed + 13)
     f1, P1 = f[0], P[0]
     py = {}
-    if p3p is not None:
-        _python_p3p_rows(py, p3p, f, P, cfg)
+    _python_p3p_rows(py, p3p, f, P, cfg)
     prog.step("time P3P from Python", 2)
     # OpenCV per call (image points, K = I): the comparison a user would make
     img = np.ascontiguousarray(f1[:, :2] / f1[:, 2:3])
@@ -536,34 +514,31 @@ def run_time(cfg: Config, prog: Progress) -> dict:
         except Exception as exc:  # an API we don't know: say so rather than fail the run
             out["poselib"] = {"error": f"{type(exc).__name__}: {exc}"}
     # OLAE: the thesis's 4-point rectangle (u = 3 and 1), and the 8 vertices of a 3U box
-    if have_olae:
-        from . import _core
-        from .protocol import rectangle
-        from .target import load_target
+    from . import _core
+    from .protocol import rectangle
+    from .target import load_target
 
-        problems = [("rect u=3", 3, rectangle(3.0)), ("rect u=1", 1, rectangle(1.0)),
-                    ("3U box, 8 points", None, load_target("3u").positions)]
-        for label, u, body in problems:
-            cam = _olae_problems(body, max(100, 1), seed=cfg.seed + 20)
-            body_c = np.ascontiguousarray(body)
-            res = {}
-            for mode, cm, reps in (("one_problem", cam[:1], cfg.olae_reps_one),
-                                   ("100_problems", cam[:100], cfg.olae_reps_many)):
-                ns, _ = _core.bench_olae(body_c, np.ascontiguousarray(cm), int(reps), int(cfg.rounds))
-                res[mode] = {name: _clock_stats(ns[0, :, k], ns[1, :, k])
-                             for k, name in enumerate(("olae", "olae_tailored"))}
-                res[mode]["reps"] = reps
-            out["olae"][label] = res
-            prog.step(f"time OLAE {label}", 3)
-        from . import olae as olae_mod
+    problems = [("rect u=3", 3, rectangle(3.0)), ("rect u=1", 1, rectangle(1.0)),
+                ("3U box, 8 points", None, load_target("3u").positions)]
+    for label, u, body in problems:
+        cam = _olae_problems(body, max(100, 1), seed=cfg.seed + 20)
+        body_c = np.ascontiguousarray(body)
+        res = {}
+        for mode, cm, reps in (("one_problem", cam[:1], cfg.olae_reps_one),
+                               ("100_problems", cam[:100], cfg.olae_reps_many)):
+            ns, _ = _core.bench_olae(body_c, np.ascontiguousarray(cm), int(reps), int(cfg.rounds))
+            res[mode] = {name: _clock_stats(ns[0, :, k], ns[1, :, k])
+                         for k, name in enumerate(("olae", "olae_tailored"))}
+            res[mode]["reps"] = reps
+        out["olae"][label] = res
+        prog.step(f"time OLAE {label}", 3)
+    from . import olae as olae_mod
 
-        body = rectangle(3.0)
-        cam = _olae_problems(body, 1, seed=cfg.seed + 21)[0]
-        tg = olae_mod.OlaeTarget(body)
-        py["olae per call"] = _per_call_ns(lambda: olae_mod.olae(body, cam), cfg.py_calls)
-        py["olae_tailored per call"] = _per_call_ns(lambda: olae_mod.olae_tailored(tg, cam), cfg.py_calls)
-    else:
-        prog.step("time OLAE: no compiled bench_olae", 9)
+    body = rectangle(3.0)
+    cam = _olae_problems(body, 1, seed=cfg.seed + 21)[0]
+    tg = olae_mod.OlaeTarget(body)
+    py["olae per call"] = _per_call_ns(lambda: olae_mod.olae(body, cam), cfg.py_calls)
+    py["olae_tailored per call"] = _per_call_ns(lambda: olae_mod.olae_tailored(tg, cam), cfg.py_calls)
     out["python"] = py
     out["headline"] = _time_headline(out)
     out["thesis"] = THESIS_TIME
@@ -872,13 +847,11 @@ def _noise_cases(cfg: Config, target, camera, rng):
 def run_noise(cfg: Config, prog: Progress) -> dict:
     import cv2
 
+    from . import _core
     from .camera import load_camera
+    from .solve import _target_blob, estimate_pose
     from .target import load_target
 
-    try:
-        from .solve import estimate_pose
-    except ImportError:
-        estimate_pose = None
     camera = load_camera(cfg.camera)
     rng = np.random.default_rng(cfg.seed + 100)
     K, dist = camera.K, camera.dist
@@ -890,7 +863,7 @@ def run_noise(cfg: Config, prog: Progress) -> dict:
            "visibility": ("geometric: vertex on a camera-facing box face, z > 0 (emission cones and image "
                           "bounds not applied; see cone_visibility for how often the presets' 85 deg cones "
                           "would leave fewer than 4)"),
-           "estimate_pose": estimate_pose is not None, "cells": [], "summary": {}}
+           "cells": [], "summary": {}}
     per_method = {m: {"speed": [], "rot_deg": [], "pos": [], "ns": [], "fail": 0, "n": 0, "skipped": 0,
                       "errors": {}} for m in NOISE_METHODS}
     pair = {"olae": [], "gn": [], "sq": [], "gn_sq": []}
@@ -903,16 +876,12 @@ def run_noise(cfg: Config, prog: Progress) -> dict:
         P = target.positions
         faces = _box_faces(target)
         cases = _noise_cases(cfg, target, camera, rng)
-        if estimate_pose is not None and _have_core("bench_pose"):
-            from . import _core
-            from .solve import _target_blob
-
-            ok4 = [c for c in cases if c["vis"].sum() >= 4]
-            bb = np.ascontiguousarray([c["b"] for c in ok4])
-            vv = np.ascontiguousarray([c["vis"] for c in ok4], dtype=np.uint8)
-            for m, flag in (("P3P + OLAE", 0), ("P3P + OLAE + GN", 1)):
-                ns, _ = _core.bench_pose(_target_blob(target), bb, vv, flag, 1, 3)
-                c_loop.setdefault(m, []).append((float(ns[0].min()), float(ns[1].min()), len(ok4)))
+        ok4 = [c for c in cases if c["vis"].sum() >= 4]
+        bb = np.ascontiguousarray([c["b"] for c in ok4])
+        vv = np.ascontiguousarray([c["vis"] for c in ok4], dtype=np.uint8)
+        for m, flag in (("P3P + OLAE", 0), ("P3P + OLAE + GN", 1)):
+            ns, _ = _core.bench_pose(_target_blob(target), bb, vv, flag, 1, 3)
+            c_loop.setdefault(m, []).append((float(ns[0].min()), float(ns[1].min()), len(ok4)))
         cells: dict = {}
         for ci, cs in enumerate(cases):
             vis, uv, b = cs["vis"], cs["uv"], cs["b"]
@@ -934,10 +903,9 @@ def run_noise(cfg: Config, prog: Progress) -> dict:
                 results[name] = (r, dt)
 
             if vis.sum() >= 4:
-                if estimate_pose is not None:
-                    timed("P3P + OLAE", lambda: _pose_out(estimate_pose(b, target, visible=vis)))
-                    timed("P3P + OLAE + GN", lambda: _pose_out(estimate_pose(b, target, visible=vis,
-                                                                             gauss_newton=True)))
+                timed("P3P + OLAE", lambda: _pose_out(estimate_pose(b, target, visible=vis)))
+                timed("P3P + OLAE + GN", lambda: _pose_out(estimate_pose(b, target, visible=vis,
+                                                                         gauss_newton=True)))
                 timed("P3P + 4th point", lambda: p3p_only(b, target, vis))
                 idx = np.flatnonzero(vis)
                 obj = np.ascontiguousarray(P[idx])
@@ -1164,16 +1132,13 @@ def _pose_frames(target, camera, n_frames: int, view: str, rng, sigma: float = 0
 def run_pose(cfg: Config, prog: Progress) -> dict:
     import cv2
 
+    from . import _core
     from .camera import load_camera
+    from .solve import _target_blob, estimate_pose
     from .target import load_target
 
     out = {"target": "3u", "camera": cfg.camera, "frames": cfg.pose_frames, "noise_px": 0.5, "range_m": 5.0,
            "rows": []}
-    try:
-        from .solve import estimate_pose
-    except ImportError:
-        estimate_pose = None
-        out["note"] = "pipeline.solve.estimate_pose not available in this build"
     target = load_target("3u")
     camera = load_camera(cfg.camera)
     rng = np.random.default_rng(cfg.seed + 200)
@@ -1186,7 +1151,7 @@ def run_pose(cfg: Config, prog: Progress) -> dict:
         b, vis, uv = fr["b"][keep], fr["vis"][keep], fr["uv"][keep]
         Rt, tt = fr["R"][keep], fr["t"][keep]
         row = {"visible": nvis, "frames": int(keep.sum())}
-        if estimate_pose is not None and keep.any():
+        if keep.any():
             for gn in (False, True):
                 label = "estimate_pose" + (" + GN" if gn else "")
                 t0 = time.perf_counter_ns()
@@ -1199,17 +1164,13 @@ def run_pose(cfg: Config, prog: Progress) -> dict:
                     lambda: estimate_pose(b[0], target, visible=vis[0], gauss_newton=gn), cfg.pose_calls)
                 row[label + " median rot deg"] = float(np.nanmedian(e["rot_deg"]))
                 row[label + " median pos"] = float(np.nanmedian(e["pos"]))
-                if _have_core("bench_pose"):
-                    from . import _core
-                    from .solve import _target_blob
-
-                    m = min(b.shape[0], 1000)
-                    reps = max(1, cfg.pose_frames // m)
-                    ns, _ = _core.bench_pose(_target_blob(target), np.ascontiguousarray(b[:m]),
-                                             np.ascontiguousarray(vis[:m], dtype=np.uint8), 1 if gn else 0,
-                                             reps, cfg.rounds)
-                    row[label + " C loop ns/frame"] = float(ns[0].min())
-                    row[label + " C loop cpu ns/frame"] = float(ns[1].min())
+                m = min(b.shape[0], 1000)
+                reps = max(1, cfg.pose_frames // m)
+                ns, _ = _core.bench_pose(_target_blob(target), np.ascontiguousarray(b[:m]),
+                                         np.ascontiguousarray(vis[:m], dtype=np.uint8), 1 if gn else 0,
+                                         reps, cfg.rounds)
+                row[label + " C loop ns/frame"] = float(ns[0].min())
+                row[label + " C loop cpu ns/frame"] = float(ns[1].min())
         idx = np.flatnonzero(vis[0])
         obj = np.ascontiguousarray(P[idx])
         img = np.ascontiguousarray(uv[0, idx])

@@ -311,15 +311,9 @@ fail:
 }
 
 
-/* ----- pose stage (pipeline/solve.py); compiled once pose.c and the P3P core have landed ----- */
-#if defined(__has_include)
-#  if __has_include("pose.h") && __has_include("pose.c") && __has_include("p3p.h")
-#    include "pose.h"
-#    define OP_HAVE_POSE 1
-#  endif
-#endif
+/* ----- pose stage (pipeline/solve.py) ----- */
+#include "pose.h"
 
-#ifdef OP_HAVE_POSE
 PyDoc_STRVAR(core_pose_target_init_doc,
 "pose_target_init(P (N,3), ijk (T,3) intc, a (T,), b (T,), R_bc (T,3,3), t_bc (T,3)) -> float64 array\n\n"
 "The op_pose_target struct, precomputed once per target, in an aligned float64 array.");
@@ -482,7 +476,6 @@ fail:
     for (k = 0; k < 7; k++) Py_XDECREF(out[k]);
     return NULL;
 }
-#endif /* OP_HAVE_POSE */
 
 /* ===== end section: OLAE and pose ===== */
 
@@ -497,21 +490,9 @@ fail:
  * in other translation units and are not inlined.  Geometry that is fixed
  * per target (orthogonal geometry, tailored OLAE target) is set up once,
  * outside the timed loop, as the solvers are meant to be used.
- * Each family is compiled only once its core file has landed.
  */
 #include <time.h>
-#if defined(__has_include)
-#  if __has_include("p3p.h") && __has_include("p3p.c")
-#    include "p3p.h"
-#    define OP_BENCH_HAVE_P3P 1
-#  endif
-#  if __has_include("olae.h") && __has_include("olae.c")
-#    include "olae.h"
-#    define OP_BENCH_HAVE_OLAE 1
-#  endif
-#endif
 
-#if defined(OP_BENCH_HAVE_P3P) || defined(OP_BENCH_HAVE_OLAE)
 static double op_bench_now_ns(void)
 {
     struct timespec ts;
@@ -553,9 +534,7 @@ static PyArrayObject *op_bench_array(PyObject *obj, int ndim, const npy_intp *ta
 }
 
 #define OP_BENCH_MAX_SOLVERS 8
-#endif
 
-#ifdef OP_BENCH_HAVE_P3P
 /* Solver codes of bench_p3p. */
 enum { OPB_KNEIP = 0, OPB_KNEIP_NORMALIZED = 1, OPB_KNEIP_ORTHOGONAL = 2, OPB_KNEIP_SQUARE = 3 };
 
@@ -672,9 +651,7 @@ fail:
     Py_XDECREF(out);
     return NULL;
 }
-#endif /* OP_BENCH_HAVE_P3P */
 
-#ifdef OP_BENCH_HAVE_OLAE
 PyDoc_STRVAR(bench_olae_doc,
 "bench_olae(body, cam, reps, rounds) -> (ns, checksum)\n\n"
 "body (N, 3), cam (M, N, 3) float64.  Alternates general OLAE (column 0) and\n"
@@ -755,16 +732,8 @@ fail:
     Py_XDECREF(out);
     return NULL;
 }
-#endif /* OP_BENCH_HAVE_OLAE */
 
-#if defined(__has_include)
-#  if __has_include("pose.h") && __has_include("pose.c") && defined(OP_BENCH_HAVE_P3P)
-#    include "pose.h"
-#    define OP_BENCH_HAVE_POSE 1
-#  endif
-#endif
 
-#ifdef OP_BENCH_HAVE_POSE
 PyDoc_STRVAR(bench_pose_doc,
 "bench_pose(target, bearings, visible, flags, reps, rounds) -> (ns, checksum)\n\n"
 "target: the blob of pose_target_init; bearings (M, N, 3) float64; visible\n"
@@ -851,7 +820,6 @@ fail:
     Py_XDECREF(out);
     return NULL;
 }
-#endif /* OP_BENCH_HAVE_POSE */
 
 /* ===== end section: bench ===== */
 
@@ -921,20 +889,12 @@ static PyMethodDef core_methods[] = {
     {"olae", core_olae, METH_VARARGS, core_olae_doc},
     {"olae_target_init", core_olae_target_init, METH_VARARGS, core_olae_target_init_doc},
     {"olae_tailored", core_olae_tailored, METH_VARARGS, core_olae_tailored_doc},
-#ifdef OP_HAVE_POSE
     {"pose_target_init", core_pose_target_init, METH_VARARGS, core_pose_target_init_doc},
     {"estimate_pose", (PyCFunction)(void (*)(void))core_estimate_pose, METH_FASTCALL, core_estimate_pose_doc},
-#endif
     /* ----- methods: bench ----- */
-#ifdef OP_BENCH_HAVE_P3P
     {"bench_p3p", bench_p3p, METH_VARARGS, bench_p3p_doc},
-#endif
-#ifdef OP_BENCH_HAVE_OLAE
     {"bench_olae", bench_olae, METH_VARARGS, bench_olae_doc},
-#endif
-#ifdef OP_BENCH_HAVE_POSE
     {"bench_pose", bench_pose, METH_VARARGS, bench_pose_doc},
-#endif
     /* ----- methods: camera ----- */
     {"undistort", core_undistort, METH_VARARGS, core_undistort_doc},
     {NULL, NULL, 0, NULL}
