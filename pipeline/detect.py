@@ -608,7 +608,6 @@ def _batch_fit(gray, rows, cfg, W, H, iters: int = 5):
     if not idx:
         return
     R = int(np.floor(cfg.fit_radius))
-    L = 2 * R + 1
     oy, ox = np.mgrid[-R:R + 1, -R:R + 1]
     disk = (ox * ox + oy * oy) <= cfg.fit_radius ** 2 + 0.5
     ox, oy = ox[disk].astype(float), oy[disk].astype(float)
@@ -633,7 +632,6 @@ def _batch_fit(gray, rows, cfg, W, H, iters: int = 5):
     J[:, :, 4] = 1.0
     J[:, :, 5] = ox
     J[:, :, 6] = oy
-    ok = np.ones(k, bool)
     for _ in range(iters):
         dx = ox[None] - u[:, None]
         dy = oy[None] - v[:, None]

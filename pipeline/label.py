@@ -525,7 +525,6 @@ def _search_stage(target, camera, P, xy_all, bearings, comp, m, skip_below, gate
         Rc, tc, _ = _p3p(bearings[perms[rows]], a, b)  # (T,4,3,3), (T,4,3)
         good = np.isfinite(tc[..., 2]) & (tc[..., 2] > 0)  # (T,4)
         # body pose per (T, 4, G): R = Rc @ Rcb_g ; t = tc - R @ t_bc_g
-        T_, S, G = len(rows), 4, len(idx)
         sel = good[:, :, None] & ok[rows][:, None, :]
         if not sel.any():
             continue

@@ -219,7 +219,6 @@ class Tracker:
     # ------------------------------------------------------------ one frame
     def process(self, image: np.ndarray, k: int) -> FrameResult:
         cfg = self.cfg
-        N = len(self.target)
         pred = self.predict(k)
         res = None
         t_det = t_lab = t_sol = 0.0
@@ -472,7 +471,7 @@ def add_parser(subparsers) -> None:
 
 def run_track(args) -> int:
     from .errors import UserError
-    from .sequence import Writers, make_plots, open_source, read_emitters_csv, read_frames_csv, write_report
+    from .sequence import Writers, open_source, read_emitters_csv, read_frames_csv, write_report
 
     import cv2
 

@@ -152,7 +152,6 @@ def render_view(board, camera: Camera, R: np.ndarray, t: np.ndarray, raymap: Ray
     """One 8-bit grey image of the board at pose (R, t)."""
     import cv2
 
-    n = raymap.n
     h, w = camera.height, camera.width
     # plane through t with normal R[:,2]; ray (x, y, 1) * lam
     nrm = R[:, 2]
@@ -178,7 +177,6 @@ def render_view(board, camera: Camera, R: np.ndarray, t: np.ndarray, raymap: Ray
         out[r0:r1] = val.mean(axis=(1, 3))
     if occlude:
         # a grey blob (a hand, a clamp) over part of the board
-        paper = board.paper_corners()
         Wb, Hb = board.extent
         c = np.array([rng.uniform(0.15, 0.85) * Wb, rng.uniform(0.15, 0.85) * Hb, 0.0])
         ax = np.array([rng.uniform(0.15, 0.3) * Wb, rng.uniform(0.2, 0.35) * Hb])
@@ -189,7 +187,6 @@ def render_view(board, camera: Camera, R: np.ndarray, t: np.ndarray, raymap: Ray
         cv2.fillPoly(mask, [np.round(uv * 16).astype(np.int32)], 255, cv2.LINE_AA, shift=4)
         a = mask.astype(np.float64) / 255.0
         out = out * (1 - a) + a * rng.uniform(80, 140)
-        del paper
     if blur > 0:
         out = cv2.GaussianBlur(out, (0, 0), blur, borderType=cv2.BORDER_REPLICATE)
     if noise > 0:
