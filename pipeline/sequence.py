@@ -268,7 +268,7 @@ def read_emitters_csv(path: str):
 FRAME_FIELDS = ["frame", "status", "time_us", "blobs", "labelled", "ids", "triple", "candidates",
                 "residual_px", "method", "detect_us", "label_us", "solve_us", "hypotheses",
                 "rot_err_deg", "trans_err_rel", "ap3p_status", "ap3p_us", "ap3p_rot_err_deg", "ap3p_trans_err_rel",
-                "name"]
+                "smoothed", "frame_residual_px", "frame_rot_err_deg", "frame_trans_err_rel", "name"]
 
 
 #: frames.csv columns that hold text; every other column is a number (empty: NaN)
@@ -384,6 +384,13 @@ def report_markdown(r: dict) -> str:
              f"{_f(a.get('speed_score'), '.5f')} |",
              f"| median time per frame (us) | {_f(r.get('median_time_us'), '.0f')} | "
              f"{_f(a.get('median_time_us'), '.0f')} (solve only) |", ""]
+    pf, sm = r.get("per_frame"), r.get("smoother") or {}
+    if pf:
+        lines += [f"- smoother: {sm.get('frames_smoothed', 0)} of {r['poses']} poses refined from the frames around "
+                  f"them (constant-velocity model, rate walk {sm.get('rate_walk_deg')} deg/s, velocity walk "
+                  f"{sm.get('velocity_walk')} m/s, detection noise {_f(sm.get('pixel_sigma'), '.3f')} px); each "
+                  f"frame on its own: median rotation error {_f(pf.get('median_rot_err_deg'), '.4f')} deg, "
+                  f"translation / range {_f(pf.get('median_trans_err_rel'), '.5f')} (poses_per_frame.tum)", ""]
     if r.get("label_accuracy") is not None:
         la = r["label_accuracy"]
         lines += [f"- labels checked against emitters.csv: {la['frames_checked']} frames, "
@@ -411,7 +418,11 @@ def make_plots(out_dir: str, rows: list[dict]) -> list[str]:
     out = []
     if np.isfinite(col("rot_err_deg")).any() or np.isfinite(col("ap3p_rot_err_deg")).any():
         fig, ax = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
-        for key, lab, c in (("", "orthopose", "C0"), ("ap3p_", "OpenCV AP3P", "C3")):
+        smoothed = np.nan_to_num(col("smoothed")).any()
+        series = [("", "orthopose, smoothed" if smoothed else "orthopose", "C0"), ("ap3p_", "OpenCV AP3P", "C3")]
+        if smoothed:
+            series.insert(1, ("frame_", "orthopose, each frame alone", "C2"))
+        for key, lab, c in series:
             ax[0].semilogy(fr, col(f"{key}rot_err_deg"), ".", ms=3, color=c, label=lab)
             ax[1].semilogy(fr, col(f"{key}trans_err_rel"), ".", ms=3, color=c, label=lab)
         ax[0].set_ylabel("rotation error (deg)")

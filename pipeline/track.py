@@ -458,6 +458,16 @@ def add_parser(subparsers) -> None:
     p.add_argument("--no-tracking", action="store_true",
                    help="search the full frame every frame (no prediction): the lost-track path, for testing")
     p.add_argument("--no-ap3p", action="store_true", help="skip the OpenCV AP3P comparison")
+    p.add_argument("--no-smooth", dest="smooth", action="store_false",
+                   help="keep each frame's own fit: skip the smoother that, once all frames are tracked, refines "
+                        "every pose from the frames around it under a constant-velocity motion model "
+                        "(poses.tum then holds the per-frame fits, which the smoother otherwise leaves in "
+                        "poses_per_frame.tum)")
+    p.add_argument("--smooth-rate", type=float, default=0.5, metavar="DEG_S",
+                   help="smoother: how much the target's rotation rate may change, std over one second, deg/s "
+                        "(larger trusts each frame more) [0.5]")
+    p.add_argument("--smooth-velocity", type=float, default=0.05, metavar="M_S",
+                   help="smoother: how much its velocity may change, std over one second, m/s [0.05]")
     p.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                    help="stage times in frames.csv and the frames/s figures: wall clock, or this process's "
                         "CPU time (fair on a loaded machine) [wall]")
@@ -483,6 +493,8 @@ def run_track(args) -> int:
     cfg = TrackConfig(detect=DetectConfig(k_sigma=args.threshold_sigma),
                       label=LabelConfig(gate_px=args.gate, max_search_blobs=args.max_search_blobs),
                       gauss_newton=args.gauss_newton, window_px=args.window, clock=args.clock)
+    if args.smooth:
+        _smooth_config(args)  # bad values fail now, not after the whole sequence
     tracker = Tracker(cam, tgt, cfg)
     truth = read_emitters_csv(seq.emitters_csv) if seq.emitters_csv else None
     try:
@@ -581,12 +593,116 @@ def run_track(args) -> int:
         if bar:
             bar.close()
         writers.close()
+        smoothing = None
+        if args.smooth and not interrupted:
+            try:
+                smoothing = smooth_outputs(out, seq, _smooth_config(args))
+            except KeyboardInterrupt:  # the per-frame files are intact: every rewrite is atomic
+                interrupted = True
         report = _report(seq, args, read_frames_csv(os.path.join(out, "frames.csv")), stats, out, interrupted)
+        report["smoother"] = smoothing or dict(applied=False)
         write_report(out, report)
     _summary(report, out)
     if interrupted:
         return 130
     return 0 if report["poses"] > 0 else 1
+
+
+def _smooth_config(args):
+    from .errors import UserError
+    from .smooth import SmoothConfig
+
+    for name, v in (("--smooth-rate", args.smooth_rate), ("--smooth-velocity", args.smooth_velocity)):
+        if not (np.isfinite(v) and v > 0):
+            raise UserError(f"{name} must be a positive number, got {v}")
+    return SmoothConfig(rate_walk_deg=float(args.smooth_rate), velocity_walk=float(args.smooth_velocity))
+
+
+def smooth_outputs(out: str, seq, cfg) -> dict:
+    """The smoother's pass over a finished run, from its own files (nothing kept in memory while
+    tracking): frames.csv, detections.csv and poses.tum are read back, every ``ok`` frame's pose is
+    refined by :func:`pipeline.smooth.smooth_poses`, the per-frame fits are kept in
+    ``poses_per_frame.tum`` and poses.tum and frames.csv are rewritten, each atomically, so an
+    interruption leaves either the old files or the new ones.  Frames ``ambiguous`` (labels known
+    only up to the target's symmetry) keep their own pose."""
+    import csv
+    import shutil
+
+    from .sequence import FRAME_FIELDS, _fmt, read_frames_csv
+    from .smooth import Observation, smooth_poses
+    from .tum import format_tum_line, read_tum
+
+    t_start = time.perf_counter()
+    cam, tgt = seq.camera, seq.target
+    rows = read_frames_csv(os.path.join(out, "frames.csv"))
+    posed = [r for r in rows if r["status"] in ("ok", "ambiguous")]
+    stamps, Rs, ts = read_tum(os.path.join(out, "poses.tum"))
+    if len(posed) != len(Rs):  # not the files this run wrote: leave them alone
+        return dict(applied=False, reason="poses.tum and frames.csv disagree")
+    dets: dict = {}
+    with open(os.path.join(out, "detections.csv"), newline="") as fh:
+        for rec in csv.DictReader(fh):
+            dets.setdefault(int(rec["frame"]), []).append((rec["id"], float(rec["u"]), float(rec["v"])))
+    index = {e: i for i, e in enumerate(tgt.ids)}
+    obs, which = [], []
+    for j, r in enumerate(posed):
+        d = dets.get(r["frame"], [])
+        if r["status"] != "ok" or len(d) < 3:
+            continue
+        uv = np.array([(u, v) for _, u, v in d])
+        P = tgt.positions[[index[e] for e, _, _ in d]]
+        obs.append(Observation(float(stamps[j]), P, cam.bearings(uv), Rs[j], ts[j]))
+        which.append(j)
+    R_s, t_s, done, info = smooth_poses(obs, float(cam.K[0, 0]), cfg)
+    n_done = int(done.sum())
+    info = dict(applied=True, frames_smoothed=n_done, rate_walk_deg=cfg.rate_walk_deg,
+                velocity_walk=cfg.velocity_walk, **info)
+    if n_done == 0:
+        info["time_s"] = time.perf_counter() - t_start
+        return info
+    R_new, t_new = Rs.copy(), ts.copy()
+    smoothed = np.zeros(len(posed), bool)
+    for j, R, t, ok in zip(which, R_s, t_s, done):
+        if ok:
+            R_new[j], t_new[j], smoothed[j] = R, t, True
+    by_frame = {r["frame"]: j for j, r in enumerate(posed)}
+    for r in rows:
+        j = by_frame.get(r["frame"])
+        if j is None:
+            continue
+        r["smoothed"] = int(smoothed[j])
+        r["frame_residual_px"] = r.get("residual_px", float("nan"))
+        r["frame_rot_err_deg"] = r.get("rot_err_deg", float("nan"))
+        r["frame_trans_err_rel"] = r.get("trans_err_rel", float("nan"))
+        if not smoothed[j]:
+            continue
+        d = dets[r["frame"]]
+        uv = np.array([(u, v) for _, u, v in d])
+        P = tgt.positions[[index[e] for e, _, _ in d]]
+        err = np.linalg.norm(cam.project(P @ R_new[j].T + t_new[j]) - uv, axis=1)
+        r["residual_px"] = float(np.sqrt(np.mean(err ** 2)))
+        k = r["frame"]
+        if seq.gt_R is not None and k < len(seq.gt_R):
+            r["rot_err_deg"], r["trans_err_rel"] = pose_errors(R_new[j], t_new[j], seq.gt_R[k], seq.gt_t[k])
+    # per-frame fits first (a copy), then the smoothed poses, then the rows that describe them
+    p_tum, p_pf = os.path.join(out, "poses.tum"), os.path.join(out, "poses_per_frame.tum")
+    shutil.copyfile(p_tum, p_pf + ".tmp")
+    os.replace(p_pf + ".tmp", p_pf)
+    with open(p_tum + ".tmp", "w") as fh:
+        fh.write("# timestamp tx ty tz qx qy qz qw  (T_cam_target, smoothed; per-frame fits: "
+                 "poses_per_frame.tum)\n")
+        for s, R, t in zip(stamps, R_new, t_new):
+            fh.write(format_tum_line(float(s), R, t) + "\n")
+    os.replace(p_tum + ".tmp", p_tum)
+    p_csv = os.path.join(out, "frames.csv")
+    with open(p_csv + ".tmp", "w", newline="") as fh:
+        w = csv.DictWriter(fh, FRAME_FIELDS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: _fmt(v) for k, v in r.items()})
+    os.replace(p_csv + ".tmp", p_csv)
+    info["time_s"] = time.perf_counter() - t_start
+    return info
 
 
 def _process_repeated(tracker: Tracker, image, k: int, n: int) -> FrameResult:
@@ -640,6 +756,12 @@ def _report(seq, args, rows, stats, out, interrupted) -> dict:
     if rot.size:
         rep.update(median_rot_err_deg=med_rot, median_trans_err_rel=med_tr,
                    speed_score=float(np.mean(np.radians(rot) + tr)) if rot.size == tr.size else None)
+        f_rot_m, f_rot = _med(good, "frame_rot_err_deg")
+        f_tr_m, f_tr = _med(good, "frame_trans_err_rel")
+        if f_rot.size:  # the smoother ran: the per-frame fits' figures too
+            rep["per_frame"] = dict(median_rot_err_deg=f_rot_m, median_trans_err_rel=f_tr_m,
+                                    speed_score=float(np.mean(np.radians(f_rot) + f_tr))
+                                    if f_rot.size == f_tr.size else None)
     times = np.array([r["time_us"] for r in rows if np.isfinite(r.get("time_us", np.nan))])
     if times.size:
         rep["median_time_us"] = float(np.median(times))
@@ -691,6 +813,12 @@ def _summary(r: dict, out: str) -> None:
         f"{f(a.get('median_trans_err_rel'), '.5f'):>14s}",
         f"  {'SPEED score':28s}{f(r.get('speed_score'), '.5f'):>14s}{f(a.get('speed_score'), '.5f'):>14s}",
     ]
+    pf = r.get("per_frame")
+    if pf:
+        sm = r.get("smoother", {})
+        lines.append(f"  smoother: {sm.get('frames_smoothed', 0)} of {r['poses']} poses refined from the frames "
+                     f"around them; each frame on its own: rotation {f(pf.get('median_rot_err_deg'), '.4f')} deg, "
+                     f"translation / range {f(pf.get('median_trans_err_rel'), '.5f')} (--no-smooth)")
     n_amb = r["status"].get("ambiguous", 0)
     if n_amb:
         lines.append(f"  note: {n_amb} frame(s) 'ambiguous': without identity codes this target is symmetric, so "
