@@ -135,7 +135,9 @@ def test_centroids_within_a_tenth_of_a_pixel(runs, name):
     assert len(err) > 50 and np.median(err) <= 0.1
 
 
-def _errors(src, out):
+def _errors(src, out, prefix="", reduce=np.median):
+    """Over the frames with a pose: ``reduce`` of (rotation error deg, translation error / range) for ours
+    (``prefix`` "frame_": each frame's own fit, before the smoother), AP3P and LM from the truth."""
     seq, truth, rows, det = load_run(src, out)
     T = seq.target
     ours, ap3p, lm = [], [], []
@@ -149,28 +151,78 @@ def _errors(src, out):
         rv, tv = cv2.solvePnPRefineLM(T.positions[idx], xy, np.eye(3), None, cv2.Rodrigues(Rg)[0],
                                       tg.reshape(3, 1).copy())
         lm.append(pose_errors(cv2.Rodrigues(rv)[0], tv.ravel(), Rg, tg))
-        ours.append((float(r["rot_err_deg"]), float(r["trans_err_rel"])))
+        ours.append((float(r[prefix + "rot_err_deg"]), float(r[prefix + "trans_err_rel"])))
         ap3p.append((float(r["ap3p_rot_err_deg"]), float(r["ap3p_trans_err_rel"])))
-    return (np.median(np.array(ours), axis=0), np.median(np.array(ap3p), axis=0),
-            np.median(np.array(lm), axis=0), len(ours))
+    return (reduce(np.array(ours), axis=0), reduce(np.array(ap3p), axis=0),
+            reduce(np.array(lm), axis=0), len(ours))
+
+
+def _rms(a, axis=0):
+    return np.sqrt(np.mean(a ** 2, axis=axis))
 
 
 @pytest.mark.parametrize("name", ["3u_tumble", "1u_tumble_stars"])
 def test_pose_as_good_as_the_detections_allow(runs, name):
+    """Tumbles at 3-4 m.  Each frame's own fit is the maximum-likelihood pose (within 1.1 x LM from the
+    truth, median).  The smoother then lowers the rotation error further.  The translation error here
+    is mostly the detections' bias: the sunlit body beside each vertex pulls its centroid about 0.01 px
+    inwards, and the target looks 0.2 % farther than it is.  Smoothing takes out the noise around
+    that bias. The RMS error falls, but the median may rise a little, because noise had pulled some
+    frames towards zero.  So the smoothed translation is held to the RMS bar."""
+    mine, ap3p, lm, n = _errors(*runs[name], prefix="frame_")
+    assert n >= 20
+    assert np.all(mine <= 1.1 * lm), (mine, lm)
+    assert np.all(mine <= ap3p), (mine, ap3p)
+    ours, ap3p, lm, n = _errors(*runs[name])
+    assert ours[0] <= 1.1 * lm[0] and np.all(ours <= ap3p), (ours, lm, ap3p)
+    ours_rms, _, lm_rms, _ = _errors(*runs[name], reduce=_rms)
+    frame_rms = _errors(*runs[name], prefix="frame_", reduce=_rms)[0]
+    assert ours_rms[1] <= 1.1 * lm_rms[1] and ours_rms[1] <= frame_rms[1], (ours_rms, lm_rms, frame_rms)
+
+
+@pytest.mark.parametrize("name", ["3u_approach", "1u_approach_stars"])
+def test_approach_as_good_as_the_detections_allow(runs, name):
+    """Far out a face of 4 coplanar emitters a few pixels wide has two poses that fit its centroids
+    about equally (the planar flip), and each frame's own fit may be 10-25 degrees off.  The smoother
+    carries the close frames' attitude back along the approach.  So the sequence's median errors come
+    within 1.1 x those of LM started at the truth (they fall below them), and below AP3P's."""
     ours, ap3p, lm, n = _errors(*runs[name])
     assert n >= 20
     assert np.all(ours <= 1.1 * lm), (ours, lm)
     assert np.all(ours <= ap3p), (ours, ap3p)
+    mine = _errors(*runs[name], prefix="frame_")[0]
+    assert np.all(mine <= ap3p), (mine, ap3p)  # the per-frame fits too
 
 
-@pytest.mark.parametrize("name", ["3u_approach", "1u_approach_stars"])
-def test_approach_no_worse_than_ap3p(runs, name):
-    """Far out a face of 4 coplanar emitters a few pixels wide has two poses that fit its centroids
-    about equally (the planar flip): there, LM started at the truth is an oracle, not a bar; our pose is
-    held against AP3P on the same points (README: known limits)."""
-    ours, ap3p, lm, n = _errors(*runs[name])
-    assert n >= 20
-    assert np.all(ours <= ap3p), (ours, ap3p)
+def test_smoothed_outputs_are_consistent(runs):
+    """poses.tum holds the smoothed poses and poses_per_frame.tum each frame's own fit, line for line.
+    frames.csv says which frames were smoothed, and its errors are those of poses.tum."""
+    src, out = runs["3u_approach"]
+    seq, truth, rows, det = load_run(src, out)
+    ts, Rs, tt = read_tum(os.path.join(out, "poses.tum"))
+    ts2, Rs2, tt2 = read_tum(os.path.join(out, "poses_per_frame.tum"))
+    okk = [k for k in sorted(rows) if rows[k]["status"] == "ok"]
+    assert np.array_equal(ts, ts2) and len(ts) == len(okk)
+    assert sum(int(rows[k]["smoothed"]) for k in okk) >= 0.9 * len(okk)
+    for j, k in enumerate(okk):
+        rot, tr = pose_errors(Rs[j], tt[j], seq.gt_R[k], seq.gt_t[k])
+        assert abs(rot - float(rows[k]["rot_err_deg"])) < 1e-3 * max(1.0, rot)
+        rot2, _ = pose_errors(Rs2[j], tt2[j], seq.gt_R[k], seq.gt_t[k])
+        assert abs(rot2 - float(rows[k]["frame_rot_err_deg"])) < 1e-3 * max(1.0, rot2)
+    rep = json.load(open(os.path.join(out, "report.json")))
+    assert rep["smoother"]["applied"] and rep["smoother"]["frames_smoothed"] >= 0.9 * len(okk)
+    assert rep["per_frame"]["median_rot_err_deg"] > rep["median_rot_err_deg"]
+
+
+def test_no_smooth_keeps_the_per_frame_fits(runs, tmp_path):
+    src, out = runs["3u_tumble"]
+    assert track(src, tmp_path / "o", "--no-smooth", "--no-ap3p") == 0
+    ts, Rs, tt = read_tum(tmp_path / "o" / "poses.tum")
+    ts2, Rs2, tt2 = read_tum(os.path.join(out, "poses_per_frame.tum"))
+    assert np.array_equal(ts, ts2) and np.allclose(Rs, Rs2, atol=1e-9) and np.allclose(tt, tt2, atol=1e-9)
+    assert not (tmp_path / "o" / "poses_per_frame.tum").exists()
+    rep = json.load(open(tmp_path / "o" / "report.json"))
+    assert rep["smoother"] == {"applied": False} and "per_frame" not in rep
 
 
 def test_reports_and_outputs(runs):
@@ -300,13 +352,14 @@ def _reproj_cost(P, xy, R, t):
 
 @pytest.mark.parametrize("name", ["3u_approach", "1u_approach_stars"])
 def test_pose_fits_the_detections_at_least_as_well_as_lm_from_the_truth(runs, name):
-    """Where LM started at the truth beats us far out (the planar flip), it is because the truth's basin is
-    not the best fit of those centroids: our pose's reprojection cost is never above LM's by more than
-    rounding on any frame (the estimator leaves nothing on the table; only a prior could pick the basin)."""
+    """Where LM started at the truth beats a frame's own fit far out (the planar flip), it is because the
+    truth's basin is not the best fit of those centroids. The per-frame pose's reprojection cost is never
+    above LM's by more than rounding on any frame: the estimator leaves nothing on the table, and only
+    a prior (the smoother's motion model) can pick the basin."""
     src, out = runs[name]
     seq, truth, rows, det = load_run(src, out)
     T = seq.target
-    ts, Rs, tt = read_tum(os.path.join(out, "poses.tum"))
+    ts, Rs, tt = read_tum(os.path.join(out, "poses_per_frame.tum"))  # each frame's own fit
     okk = [k for k in sorted(det) if rows[k]["status"] == "ok"]
     assert len(okk) == len(Rs) and len(okk) >= 20
     worse = 0
