@@ -19,7 +19,6 @@ import tempfile
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:0] = [ROOT, os.path.join(ROOT, "tests")]
 
-
 from test_track import LIGHT, SAMPLE, _errors, coloured_target, labels_right, load_run, resolvable, track  # noqa: E402
 
 SEQUENCES = {  # name: (target, trajectory, frames, seed, extra render options), as in tests/test_track.py
