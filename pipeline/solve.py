@@ -27,18 +27,26 @@
    placed along its measured bearing at the depth nearest the P3P prediction,
    ``p'_i = (X_i . b_i) b_i``, and OLAE fits ``(R, t)`` to all of them, solved
    relative to the P3P rotation (so the CRP 180-degree singularity never arises).
-   Then the translation is refitted for OLAE's rotation: the ``t`` minimising the
-   object-space error ``sum |(I - b_i b_i^T)(R P_i + t)|^2`` (closed form, 3x3).
-   OLAE ties ``t`` to the centroid of the P3P-placed points (ch. V.H, Fig. 21);
-   the refit gives the bearings' own best ``t``.  This hand-off runs twice
-   (``OLAE_PASSES``; ``olae_passes=1`` for once): the second pass places the
-   points from the refined pose.  On the test protocol (lowcost640, 1-10 m,
-   1500 views) median rotation errors, deg: 3U at 0.1 px AP3P 2.67, one pass
-   2.41, two 2.31; at 1 px AP3P 27.4, one 26.0, two 25.5 (1U alike).
-   Over 2000 noisy demo frames (3U, 0.1 px) one pass gives median errors of
-   2.51 deg / 6.06e-3 of range, two passes 2.42 deg / 5.98e-3, AP3P 2.54 deg /
-   6.49e-3, Gauss-Newton 1.82 deg / 4.98e-3; OLAE's own ``t`` (no refit) is
-   about 10 % worse than AP3P's.
+   One pass by default (``olae_passes=2``: a second pass places the points
+   from the first pass's pose, whose ``t`` is then refitted as below).
+5b. **Object-space Newton step** (``newton_step=True``, the default): one
+   Gauss-Newton step on the object-space error
+   ``sum |(I - b_i b_i^T)(R P_i + t)|^2`` (Lu, Hager & Mjolsness 2000).  Its
+   residual is linear in ``t`` and, to first order, in a small rotation ``w``
+   about the target centroid, so the step is one linear least-squares solve:
+   ``t`` eliminated through ``A = sum (I - b b^T)``, a 3x3 system for ``w``,
+   ``R <- Cayley(w / 2) R``; formed in a frame whose third axis is the mean
+   bearing (``1 - z^2`` as ``x^2 + y^2``: a small far target keeps its depth
+   accuracy).  Repeating OLAE hand-off passes (place, OLAE, refit ``t``)
+   converges to the same minimum only linearly: over the noise study of
+   ``orthopose bench`` (7200 cases, median SPEED score) one pass 0.021, two
+   0.016, twenty 0.0091, one pass + this step 0.0091 (Gauss-Newton 0.0087), at
+   the cost of about one extra pass.  With ``newton_step=False`` the
+   translation is refitted for OLAE's rotation instead: the ``t`` minimising
+   the same error for fixed ``R`` (closed form, 3x3); OLAE ties ``t`` to the
+   centroid of the P3P-placed points (ch. V.H, Fig. 21), the refit gives the
+   bearings' own best ``t``.  The refit is also the fallback if the step's
+   system is singular.
 6. **Gauss-Newton** (``gauss_newton=True``): the ch. V.H optimal estimate,
    least squares on the tangent-plane bearing error ``(b_i x X_i) / (b_i . X_i)``
    (tangent of the angular error) over every seen emitter, at most 10 steps,
@@ -70,12 +78,16 @@ from .olae import olae
 _F64 = np.dtype(np.float64)
 _BOOL = np.dtype(bool)
 
-#: constants of the C pose stage (OP_POSE_MAX_POINTS, _MAX_TRIPLES, _TRIPLE_TRIES, _GN_MAX_ITER, _OLAE_PASSES)
+#: constants of the C pose stage (OP_POSE_MAX_POINTS, _MAX_TRIPLES, _TRIPLE_TRIES, _GN_MAX_ITER)
 MAX_POINTS = 16
 MAX_TRIPLES = 64
 TRIPLE_TRIES = 3
 GN_MAX_ITER = 10
-OLAE_PASSES = 2
+#: default OLAE hand-off passes (step 5)
+OLAE_PASSES = 1
+#: flags of op_estimate_pose (pose.h): OP_POSE_GAUSS_NEWTON, OP_POSE_TWO_PASSES, OP_POSE_NO_NEWTON
+_FLAG_GN, _FLAG_TWO_PASSES, _FLAG_NO_NEWTON = 1, 2, 4
+_NEWTON_SINGULAR_TOL = 1e-18  # POSE_NEWTON_SINGULAR_TOL: the step's 3x3 system det <= this * trace^3 is singular
 _MIN_NORM = 1e-12
 _GN_COST_SLACK = 1e-9  # a step is kept unless it raises the cost by more than rounding
 _GN_STEP2_TOL = 1e-24  # converged: squared step (rad^2 + m^2 / (1 + |t|^2))
@@ -127,7 +139,7 @@ def _check_target(target, P) -> None:
 
 
 def estimate_pose(bearings, target, visible=None, *, gauss_newton: bool = False, olae_passes: int = OLAE_PASSES,
-                  backend: str = "c") -> PoseResult:
+                  newton_step: bool = True, backend: str = "c") -> PoseResult:
     """Pose of ``target`` from labelled bearings.
 
     Parameters
@@ -142,20 +154,30 @@ def estimate_pose(bearings, target, visible=None, *, gauss_newton: bool = False,
     gauss_newton : bool
         Finish with Gauss-Newton on the bearing error (slower, optimal).
     olae_passes : 1 or 2
-        OLAE hand-off passes (step 5).  2 (default) places the points a second
-        time from the refined pose; 1 is about 20 % faster and about 5 % less
-        accurate under noise (still no worse than AP3P in the tests).
+        OLAE hand-off passes (step 5).  1 (default); 2 places the points a
+        second time from the refined pose (a little more accurate, about 15 %
+        slower).
+    newton_step : bool
+        Finish step 5 with one Gauss-Newton step on the object-space error
+        (default; about half the median error of OLAE alone under noise).
+        False: OLAE's rotation with the refitted translation, about 20 %
+        faster (``olae_passes=2, newton_step=False`` is the pipeline of
+        orthopose <= 0.1.0).
     backend : "c" or "numpy"
 
     Returns
     -------
     PoseResult
     """
-    flags = 1 if gauss_newton else 0
-    if olae_passes != OLAE_PASSES:
-        if olae_passes != 1 or type(olae_passes) is bool:
-            raise ValueError(f"olae_passes must be 1 or 2, got {olae_passes!r}")
-        flags |= 2
+    flags = _FLAG_GN if gauss_newton else 0
+    if isinstance(olae_passes, bool) or olae_passes not in (1, 2):
+        raise ValueError(f"olae_passes must be 1 or 2, got {olae_passes!r}")
+    if olae_passes == 2:
+        flags |= _FLAG_TWO_PASSES
+    if newton_step is not True:
+        if newton_step is not False:
+            raise ValueError(f"newton_step must be True or False, got {newton_step!r}")
+        flags |= _FLAG_NO_NEWTON
     if backend == "c":
         blob = target.__dict__.get("_orthopose_pose_blob")
         if blob is None:
@@ -176,7 +198,7 @@ def estimate_pose(bearings, target, visible=None, *, gauss_newton: bool = False,
             raise ValueError(f"bearings must have shape (..., {len(target.emitters)}, 3) for target "
                              f"{target.name!r}, got {f.shape}") from None
     if backend == "numpy":
-        return _estimate_pose_np(bearings, target, visible, gauss_newton, olae_passes)
+        return _estimate_pose_np(bearings, target, visible, gauss_newton, olae_passes, newton_step)
     raise ValueError(f"backend must be 'c' or 'numpy', got {backend!r}")
 
 
@@ -205,7 +227,7 @@ def _as_visible(visible, shape) -> np.ndarray:
 
 # ------------------------------------------------------------------ NumPy reference
 
-def _estimate_pose_np(bearings, target, visible, gauss_newton, passes=OLAE_PASSES) -> PoseResult:
+def _estimate_pose_np(bearings, target, visible, gauss_newton, passes=OLAE_PASSES, newton=True) -> PoseResult:
     P = np.asarray(target.positions, dtype=float)
     _check_target(target, P)
     n = P.shape[0]
@@ -226,7 +248,7 @@ def _estimate_pose_np(bearings, target, visible, gauss_newton, passes=OLAE_PASSE
     res = np.full(M, np.nan)
     resv = np.full((M, n), np.nan)
     for m in range(M):
-        out = _pose_one_np(P, triples, F[m], V[m], gauss_newton, passes)
+        out = _pose_one_np(P, triples, F[m], V[m], gauss_newton, passes, newton)
         if out is not None:
             R[m], t[m], tri[m], ncand[m], res[m], resv[m] = out
             ok[m] = True
@@ -236,7 +258,7 @@ def _estimate_pose_np(bearings, target, visible, gauss_newton, passes=OLAE_PASSE
                       ncand.reshape(batch), res.reshape(batch), resv.reshape(batch + (n,)))
 
 
-def _pose_one_np(P, triples, f, vis, gauss_newton, passes=OLAE_PASSES):
+def _pose_one_np(P, triples, f, vis, gauss_newton, passes=OLAE_PASSES, newton=True):
     from . import p3p
 
     _pose_one_np.last_ncand = 0
@@ -318,14 +340,21 @@ def _pose_one_np(P, triples, f, vis, gauss_newton, passes=OLAE_PASSES):
     # OLAE inputs: each seen emitter along its bearing at the depth nearest the P3P prediction
     idx = np.flatnonzero(seen)
     R, t = R0, t0
-    for _ in range(passes):
+    for p in range(passes):
         X = P[idx] @ R.T + t
         r = np.sum(X * b[idx], axis=-1)
         pc = r[:, None] * b[idx]
         R, t = olae(P[idx], pc, prior=R, backend="numpy")
         if not np.all(np.isfinite(R)):
             return None
-        t = _refit_translation_np(P[idx], b[idx], R, t)
+        if not (newton and p == passes - 1):  # before the Newton step a refit is redundant
+            t = _refit_translation_np(P[idx], b[idx], R, t)
+    if newton:
+        step = _newton_step_np(P[idx], b[idx], R, t)
+        if step is None:
+            t = _refit_translation_np(P[idx], b[idx], R, t)
+        else:
+            R, t = step
     if gauss_newton:
         R, t = _gauss_newton_np(P[idx], b[idx], R, t)
     X = P[idx] @ R.T + t
@@ -341,15 +370,12 @@ def _pose_one_np(P, triples, f, vis, gauss_newton, passes=OLAE_PASSES):
 _pose_one_np.last_ncand = 0
 
 
-def _refit_translation_np(P, b, R, t):
-    """t minimising sum |(I - b b^T)(R P_i + t)|^2 (object-space error) for fixed R; t kept if singular.
-
-    Solved in a frame whose third axis is the mean bearing, where ``1 - z^2`` is
-    formed as ``x^2 + y^2`` (no cancellation for a small, far target).
-    """
+def _bearing_frame_np(b):
+    """Frame E (rows e1, e2, e3; e3 along the mean bearing), the bearings in it (x, y, z), s2 = x^2 + y^2
+    (= 1 - z^2 without cancellation) and A = sum (I - b b^T) in E; None if A is singular."""
     m = b.sum(axis=0)
     if not np.linalg.norm(m) > 0:
-        return t
+        return None
     e3 = m / np.linalg.norm(m)
     a = np.abs(e3)
     k = 0 if (a[0] <= a[1] and a[0] <= a[2]) else (1 if a[1] <= a[2] else 2)
@@ -358,19 +384,84 @@ def _refit_translation_np(P, b, R, t):
     e2 = np.cross(e3, e1)
     E = np.stack([e1, e2, e3])  # rows
     bp = b @ E.T
-    Yp = (P @ R.T) @ E.T
     x, y, z = bp.T
     s2 = x * x + y * y
     A = np.array([[np.sum(1 - x * x), -np.sum(x * y), -np.sum(x * z)],
                   [-np.sum(x * y), np.sum(1 - y * y), -np.sum(y * z)],
                   [-np.sum(x * z), -np.sum(y * z), np.sum(s2)]])
+    if not np.linalg.det(A) > 1e-15 * np.trace(A) ** 3:
+        return None
+    return E, bp, s2, A
+
+
+def _refit_translation_np(P, b, R, t):
+    """t minimising sum |(I - b b^T)(R P_i + t)|^2 (object-space error) for fixed R; t kept if singular.
+
+    Solved in a frame whose third axis is the mean bearing, where ``1 - z^2`` is
+    formed as ``x^2 + y^2`` (no cancellation for a small, far target).
+    """
+    fr = _bearing_frame_np(b)
+    if fr is None:
+        return t
+    E, bp, s2, A = fr
+    x, y, z = bp.T
+    Yp = (P @ R.T) @ E.T
     bY = np.sum(bp * Yp, axis=1)
     rhs = -np.array([np.sum(Yp[:, 0] - x * bY), np.sum(Yp[:, 1] - y * bY),
                      np.sum(Yp[:, 2] * s2 - z * (x * Yp[:, 0] + y * Yp[:, 1]))])
-    if not np.linalg.det(A) > 1e-15 * np.trace(A) ** 3:
-        return t
     tn = E.T @ np.linalg.solve(A, rhs)
     return tn if np.all(np.isfinite(tn)) else t
+
+
+def _cayley_half(w):
+    """Rotation by about |w| about w: Cayley of g = w / 2, ((1 - g.g) I + 2 g g^T + 2 [g]x) / (1 + g.g)."""
+    g = 0.5 * w
+    gg = float(g @ g)
+    G = np.array([[0, -g[2], g[1]], [g[2], 0, -g[0]], [-g[1], g[0], 0]])
+    return ((1 - gg) * np.eye(3) + 2 * np.outer(g, g) + 2 * G) / (1 + gg)
+
+
+def _newton_step_np(P, b, R, t):
+    """One Gauss-Newton step on sum |(I - b b^T)(R P_i + t)|^2; (R, t), or None if singular (C: newton_step).
+
+    X_i = Y_i + T with Y_i = R q_i (q centred), T = R cb + t; linearised in a rotation w about the centroid
+    and in dT: r_i = (I - b b^T)(X_i - [Y_i]x w + dT).  Normal equations with H_ww = sum |Y|^2 I - Y Y^T - c c^T
+    (c = b x Y), H_wT = sum c b^T, H_TT = A, gradient (sum Y x e, sum e), e = (I - b b^T) X; dT eliminated.
+    """
+    fr = _bearing_frame_np(b)
+    if fr is None:
+        return None
+    E, bp, s2, A = fr
+    x, y, z = bp.T
+    cb = P.mean(axis=0)
+    q = P - cb
+    Tc = R @ cb + t
+    T = E @ Tc
+    Y = q @ (E @ R).T
+    X = Y + T
+    xy = x * X[:, 0] + y * X[:, 1]
+    dd = xy + z * X[:, 2]
+    e = np.stack([X[:, 0] - x * dd, X[:, 1] - y * dd, X[:, 2] * s2 - z * xy], axis=1)
+    c = np.cross(bp, Y)
+    gT = e.sum(axis=0)
+    gw = np.cross(Y, e).sum(axis=0)
+    K = c.T @ bp
+    syy = Y.T @ Y
+    Hww = np.trace(syy) * np.eye(3) - syy - c.T @ c
+    Ainv = np.linalg.inv(A)
+    Z = Ainv @ K.T
+    zg = Ainv @ gT
+    S = Hww - K @ Z
+    rhs = -gw + K @ zg
+    if not np.linalg.det(S) > _NEWTON_SINGULAR_TOL * np.trace(S) ** 3:
+        return None
+    w = np.linalg.solve(S, rhs)
+    d = -(zg + Z @ w)
+    Rn = _cayley_half(E.T @ w) @ R
+    tn = Tc + E.T @ d - Rn @ cb
+    if not (np.all(np.isfinite(Rn)) and np.all(np.isfinite(tn))):
+        return None
+    return Rn, tn
 
 
 def _orthonormalize(R):

@@ -263,23 +263,70 @@ def test_garbage_bearings_give_rotations_or_nan(name):
     assert not r.ok.any() and np.all(np.isnan(r.R))
 
 
-def test_one_pass_option_exact_and_matches_numpy(target):
+REFINE = [{}, {"olae_passes": 2}, {"newton_step": False}, {"olae_passes": 2, "newton_step": False}]
+
+
+@pytest.mark.parametrize("kw", REFINE)
+def test_refinement_options_exact_and_match_numpy(target, kw):
     rng = np.random.default_rng(18)
     f, vis, R, t = noiseless(target, 200, rng)
-    r = estimate_pose(f, target, vis, olae_passes=1)
+    r = estimate_pose(f, target, vis, **kw)
     assert r.ok.all() and np.max(np.abs(r.R - R)) < 1e-9 and np.max(np.abs(r.t - t)) < 1e-9
     fn = f[:100] + rng.normal(size=f[:100].shape) * 2e-4
-    a = estimate_pose(fn, target, vis[:100], olae_passes=1)
-    b = estimate_pose(fn, target, vis[:100], olae_passes=1, backend="numpy")
+    a = estimate_pose(fn, target, vis[:100], **kw)
+    b = estimate_pose(fn, target, vis[:100], backend="numpy", **kw)
+    np.testing.assert_array_equal(a.ok, b.ok)
     np.testing.assert_array_equal(a.triple, b.triple)
     np.testing.assert_allclose(a.R, b.R, atol=1e-9)
     np.testing.assert_allclose(a.t, b.t, atol=1e-9)
-    # one pass is a different (cheaper) estimate than the default two under noise
-    two = estimate_pose(fn, target, vis[:100])
-    assert np.max(np.abs(two.R - a.R)) > 1e-9
+    np.testing.assert_allclose(a.residuals_rad, b.residuals_rad, atol=1e-9)
+
+
+def test_refinement_options_differ_and_bad_values_rejected(target):
+    rng = np.random.default_rng(20)
+    f, vis, _, _ = noiseless(target, 60, rng)
+    fn = f + rng.normal(size=f.shape) * 2e-4
+    poses = [estimate_pose(fn, target, vis, **kw).R for kw in REFINE]
+    for i in range(len(poses)):
+        for j in range(i):
+            assert np.max(np.abs(poses[i] - poses[j])) > 1e-9
     for bad in (0, 3, 1.5, True, "1"):
         with pytest.raises(ValueError):
             estimate_pose(f[:2], target, olae_passes=bad)
+    for bad in (0, 1, None, "yes"):
+        with pytest.raises(ValueError):
+            estimate_pose(f[:2], target, newton_step=bad)
+
+
+def _object_space_cost(P, b, vis, R, t):
+    X = np.einsum("mij,nj->mni", R, P) + t[:, None, :]
+    e = X - np.sum(X * b, axis=-1, keepdims=True) * b
+    return np.sum(np.where(vis, np.sum(e * e, axis=-1), 0.0), axis=-1)
+
+
+def test_newton_step_lowers_object_space_error_and_pose_error(target):
+    """The step lowers sum |(I - b b^T)(R P + t)|^2 (computed here directly) below OLAE with the refitted t,
+    and the poses are closer to the truth under pixel noise."""
+    cam = load_camera("lowcost640")
+    rng = np.random.default_rng(21)
+    b, vis, Rt, tt = synthetic_views(target, cam, 600, 0.5, (2.0, 15.0), rng)
+    new = estimate_pose(b, target, vis)
+    old = estimate_pose(b, target, vis, newton_step=False)
+    ok = new.ok & old.ok
+    assert ok.sum() >= 200
+    bn = np.where(np.isnan(b), 0.0, b)
+    bn = bn / np.maximum(np.linalg.norm(bn, axis=-1, keepdims=True), 1e-300)
+    P = target.positions
+    cn = _object_space_cost(P, bn[ok], vis[ok], new.R[ok], new.t[ok])
+    co = _object_space_cost(P, bn[ok], vis[ok], old.R[ok], old.t[ok])
+    # one Gauss-Newton step, not a converged minimiser: it overshoots in a few per cent of these noisy views
+    assert np.mean(cn <= co * (1 + 1e-9)) >= 0.9 and np.mean(cn) < np.mean(co)
+    ern = rotation_error_deg(new.R[ok], Rt[ok])
+    ero = rotation_error_deg(old.R[ok], Rt[ok])
+    assert np.median(ern) < np.median(ero)
+    rng_m = np.linalg.norm(tt[ok], axis=1)
+    assert (np.median(np.linalg.norm(new.t[ok] - tt[ok], axis=1) / rng_m)
+            < np.median(np.linalg.norm(old.t[ok] - tt[ok], axis=1) / rng_m))
 
 
 def test_visibility_forms_agree(target):

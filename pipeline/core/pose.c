@@ -1,4 +1,5 @@
-/* Pose stage: triple choice, tailored P3P, disambiguation, OLAE, optional Gauss-Newton; see pose.h. */
+/* Pose stage: triple choice, tailored P3P, disambiguation, OLAE, object-space Newton step, optional
+ * Gauss-Newton; see pose.h. */
 #include "pose.h"
 
 #include <math.h>
@@ -10,6 +11,8 @@
  * converged when the squared step (rotation rad^2 + translation^2 / (1 + |t|^2)) is below the tolerance */
 #define POSE_GN_COST_SLACK 1e-9
 #define POSE_GN_STEP2_TOL 1e-24
+/* object-space Newton step: skipped when its 3x3 rotation system has det <= this * trace^3 */
+#define POSE_NEWTON_SINGULAR_TOL 1e-18
 
 int op_pose_target_init(op_pose_target *tg, const double *P, int n, const int *ijk, const double *a,
                         const double *b, const double *R_bc, const double *t_bc, int ntr)
@@ -179,7 +182,7 @@ static void orthonormalize(double R[9])
 }
 
 /* C = A B (3x3, row-major) */
-static void mat3_mul(const double *restrict A, const double *restrict B, double *restrict C)
+static inline void mat3_mul(const double *restrict A, const double *restrict B, double *restrict C)
 {
     int r;
     for (r = 0; r < 3; ++r) {
@@ -292,6 +295,161 @@ static int refit_apply(const refit_frame *restrict F, const double *restrict Ps,
     t[0] = tn[0];
     t[1] = tn[1];
     t[2] = tn[2];
+    return 1;
+}
+
+/* One Gauss-Newton step on the object-space error sum |(I - b_i b_i^T)(R P_i + t)|^2 (Lu, Hager & Mjolsness
+ * 2000), whose fixed point the hand-off iteration of OLAE passes approaches only linearly.  The residual is
+ * linear in t and, to first order, in a rotation w about the target centroid: with Y_i = R q_i (q centred body
+ * points), T = R cb + t, X_i = Y_i + T, e_i = (I - b b^T) X_i and c_i = b_i x Y_i, the normal equations are
+ *     [H_ww  H_wT] [w ]     [sum Y_i x e_i]      H_ww = sum |Y|^2 I - Y Y^T - c c^T,
+ *     [H_wT' A   ] [dT] = - [sum e_i      ],     H_wT = sum [Y]x + c b^T,  A = sum I - b b^T,
+ * solved by eliminating dT (A^-1 from the refit frame) and a 3x3 adjugate; R <- Cayley(w) R, T <- T + dT.
+ * Everything is formed in the refit frame E (e3 along the mean bearing, 1 - z^2 as x^2 + y^2), where a
+ * small far target's depth direction keeps its accuracy.  Returns 1, or 0 with R, t unchanged. */
+static int newton_step(const refit_frame *restrict F, const double *restrict q, int ns, const double *restrict cb,
+                       const double *restrict B, double *restrict R, double *restrict t)
+{
+    double RE[9], M[9], Yb[3 * OP_POSE_MAX_POINTS], Cb[3 * OP_POSE_MAX_POINTS], Tc[3], T0, T1, T2;
+    double gw0 = 0, gw1 = 0, gw2 = 0, gT0 = 0, gT1 = 0, gT2 = 0;
+    double scc00 = 0, scc01 = 0, scc02 = 0, scc11 = 0, scc12 = 0, scc22 = 0;
+    double k00 = 0, k01 = 0, k02 = 0, k10 = 0, k11 = 0, k12 = 0, k20 = 0, k21 = 0, k22 = 0;
+    double Z[9], S00, S01, S02, S11, S12, S22, zg0, zg1, zg2, r0, r1, r2, a00, a01, a02, a11, a12, a22;
+    double det, tr, iv, w0, w1, w2, d0, d1, d2, wc[3], dc[3], Rn[9], g2, ic, gx, gy, gz, Q[9], ty;
+    const double *E = F->E, *a = F->adj, inv = F->inv;
+    int i, r;
+    if (!F->ok) return 0;
+    mat3_mul(E, R, RE);
+    /* the centroid in the camera frame, then in E */
+    for (r = 0; r < 3; ++r) Tc[r] = R[3 * r] * cb[0] + R[3 * r + 1] * cb[1] + R[3 * r + 2] * cb[2] + t[r];
+    T0 = E[0] * Tc[0] + E[1] * Tc[1] + E[2] * Tc[2];
+    T1 = E[3] * Tc[0] + E[4] * Tc[1] + E[5] * Tc[2];
+    T2 = E[6] * Tc[0] + E[7] * Tc[1] + E[8] * Tc[2];
+    /* three short loops rather than one with 21 accumulators (x86-64 has 16 registers) */
+    for (i = 0; i < ns; ++i) {
+        const double *qi = q + 3 * i;
+        const double x = F->x[i], y = F->y[i], z = F->z[i];
+        const double Y0 = RE[0] * qi[0] + RE[1] * qi[1] + RE[2] * qi[2];
+        const double Y1 = RE[3] * qi[0] + RE[4] * qi[1] + RE[5] * qi[2];
+        const double Y2 = RE[6] * qi[0] + RE[7] * qi[1] + RE[8] * qi[2];
+        const double X0 = Y0 + T0, X1 = Y1 + T1, X2 = Y2 + T2;
+        const double xy = x * X0 + y * X1, dd = xy + z * X2;
+        const double e0 = X0 - x * dd, e1 = X1 - y * dd, e2 = X2 * F->s2[i] - z * xy;
+        Yb[3 * i] = Y0;
+        Yb[3 * i + 1] = Y1;
+        Yb[3 * i + 2] = Y2;
+        gT0 += e0;
+        gT1 += e1;
+        gT2 += e2;
+        gw0 += Y1 * e2 - Y2 * e1;
+        gw1 += Y2 * e0 - Y0 * e2;
+        gw2 += Y0 * e1 - Y1 * e0;
+    }
+    for (i = 0; i < ns; ++i) {
+        const double x = F->x[i], y = F->y[i], z = F->z[i], Y0 = Yb[3 * i], Y1 = Yb[3 * i + 1], Y2 = Yb[3 * i + 2];
+        const double c0 = y * Y2 - z * Y1, c1 = z * Y0 - x * Y2, c2 = x * Y1 - y * Y0;
+        Cb[3 * i] = c0;
+        Cb[3 * i + 1] = c1;
+        Cb[3 * i + 2] = c2;
+        scc00 += c0 * c0;
+        scc01 += c0 * c1;
+        scc02 += c0 * c2;
+        scc11 += c1 * c1;
+        scc12 += c1 * c2;
+        scc22 += c2 * c2;
+    }
+    /* K = H_wT = sum [Y]x + c b^T = sum c b^T (the Y_i = R q_i are centred) */
+    for (i = 0; i < ns; ++i) {
+        const double x = F->x[i], y = F->y[i], z = F->z[i], c0 = Cb[3 * i], c1 = Cb[3 * i + 1], c2 = Cb[3 * i + 2];
+        k00 += c0 * x;
+        k01 += c0 * y;
+        k02 += c0 * z;
+        k10 += c1 * x;
+        k11 += c1 * y;
+        k12 += c1 * z;
+        k20 += c2 * x;
+        k21 += c2 * y;
+        k22 += c2 * z;
+    }
+    /* sum Y Y^T = (E R) B (E R)^T: M = RE B, then the upper triangle of M RE^T */
+    mat3_mul(RE, B, M);
+    /* Z = A^-1 K^T (A^-1 = adj / det, symmetric); column r of K^T is row r of K */
+#define POSE_ZCOL(r, q0, q1, q2)                                  \
+    Z[r] = (a[0] * (q0) + a[1] * (q1) + a[2] * (q2)) * inv;         \
+    Z[3 + r] = (a[1] * (q0) + a[3] * (q1) + a[4] * (q2)) * inv;     \
+    Z[6 + r] = (a[2] * (q0) + a[4] * (q1) + a[5] * (q2)) * inv
+    POSE_ZCOL(0, k00, k01, k02);
+    POSE_ZCOL(1, k10, k11, k12);
+    POSE_ZCOL(2, k20, k21, k22);
+#undef POSE_ZCOL
+    zg0 = (a[0] * gT0 + a[1] * gT1 + a[2] * gT2) * inv;
+    zg1 = (a[1] * gT0 + a[3] * gT1 + a[4] * gT2) * inv;
+    zg2 = (a[2] * gT0 + a[4] * gT1 + a[5] * gT2) * inv;
+    {
+        const double y00 = M[0] * RE[0] + M[1] * RE[1] + M[2] * RE[2];
+        const double y01 = M[0] * RE[3] + M[1] * RE[4] + M[2] * RE[5];
+        const double y02 = M[0] * RE[6] + M[1] * RE[7] + M[2] * RE[8];
+        const double y11 = M[3] * RE[3] + M[4] * RE[4] + M[5] * RE[5];
+        const double y12 = M[3] * RE[6] + M[4] * RE[7] + M[5] * RE[8];
+        const double y22 = M[6] * RE[6] + M[7] * RE[7] + M[8] * RE[8];
+        ty = y00 + y11 + y22;
+        /* Schur complement S = H_ww - K A^-1 K^T, H_ww = sum |Y|^2 I - Y Y^T - c c^T */
+        S00 = ty - y00 - scc00 - (k00 * Z[0] + k01 * Z[3] + k02 * Z[6]);
+        S01 = -y01 - scc01 - (k00 * Z[1] + k01 * Z[4] + k02 * Z[7]);
+        S02 = -y02 - scc02 - (k00 * Z[2] + k01 * Z[5] + k02 * Z[8]);
+        S11 = ty - y11 - scc11 - (k10 * Z[1] + k11 * Z[4] + k12 * Z[7]);
+        S12 = -y12 - scc12 - (k10 * Z[2] + k11 * Z[5] + k12 * Z[8]);
+        S22 = ty - y22 - scc22 - (k20 * Z[2] + k21 * Z[5] + k22 * Z[8]);
+    }
+    r0 = -gw0 + (k00 * zg0 + k01 * zg1 + k02 * zg2);
+    r1 = -gw1 + (k10 * zg0 + k11 * zg1 + k12 * zg2);
+    r2 = -gw2 + (k20 * zg0 + k21 * zg1 + k22 * zg2);
+    a00 = S11 * S22 - S12 * S12;
+    a01 = S02 * S12 - S01 * S22;
+    a02 = S01 * S12 - S02 * S11;
+    a11 = S00 * S22 - S02 * S02;
+    a12 = S01 * S02 - S00 * S12;
+    a22 = S00 * S11 - S01 * S01;
+    det = S00 * a00 + S01 * a01 + S02 * a02;
+    tr = S00 + S11 + S22;
+    if (!(det > POSE_NEWTON_SINGULAR_TOL * tr * tr * tr)) return 0;
+    iv = 1.0 / det;
+    w0 = (a00 * r0 + a01 * r1 + a02 * r2) * iv;
+    w1 = (a01 * r0 + a11 * r1 + a12 * r2) * iv;
+    w2 = (a02 * r0 + a12 * r1 + a22 * r2) * iv;
+    d0 = -(zg0 + Z[0] * w0 + Z[1] * w1 + Z[2] * w2);
+    d1 = -(zg1 + Z[3] * w0 + Z[4] * w1 + Z[5] * w2);
+    d2 = -(zg2 + Z[6] * w0 + Z[7] * w1 + Z[8] * w2);
+    /* back to the camera frame: w_c = E^T w, dT_c = E^T dT */
+    for (r = 0; r < 3; ++r) {
+        wc[r] = E[r] * w0 + E[3 + r] * w1 + E[6 + r] * w2;
+        dc[r] = E[r] * d0 + E[3 + r] * d1 + E[6 + r] * d2;
+    }
+    /* Cayley rotation with g = w / 2 (angle 2 atan(|w| / 2) = |w| - |w|^3 / 12 ...): ((1 - g.g) I + 2 g g^T
+     * + 2 [g]x) / (1 + g.g), a rotation however large w is */
+    gx = 0.5 * wc[0];
+    gy = 0.5 * wc[1];
+    gz = 0.5 * wc[2];
+    g2 = gx * gx + gy * gy + gz * gz;
+    ic = 1.0 / (1.0 + g2);
+    Q[0] = (1.0 - g2 + 2.0 * gx * gx) * ic;
+    Q[1] = 2.0 * (gx * gy - gz) * ic;
+    Q[2] = 2.0 * (gx * gz + gy) * ic;
+    Q[3] = 2.0 * (gx * gy + gz) * ic;
+    Q[4] = (1.0 - g2 + 2.0 * gy * gy) * ic;
+    Q[5] = 2.0 * (gy * gz - gx) * ic;
+    Q[6] = 2.0 * (gx * gz - gy) * ic;
+    Q[7] = 2.0 * (gy * gz + gx) * ic;
+    Q[8] = (1.0 - g2 + 2.0 * gz * gz) * ic;
+    mat3_mul(Q, R, Rn);
+    {
+        double tn[3];
+        for (r = 0; r < 3; ++r)
+            tn[r] = Tc[r] + dc[r] - (Rn[3 * r] * cb[0] + Rn[3 * r + 1] * cb[1] + Rn[3 * r + 2] * cb[2]);
+        if (!(isfinite(tn[0]) && isfinite(tn[1]) && isfinite(tn[2]) && isfinite(g2))) return 0;
+        for (r = 0; r < 9; ++r) R[r] = Rn[r];
+        for (r = 0; r < 3; ++r) t[r] = tn[r];
+    }
     return 1;
 }
 
@@ -641,8 +799,9 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
     }
     orthonormalize(R0);
     /* 5. OLAE over every seen emitter, each placed along its bearing at the depth nearest the prediction
-     *    (ch. V.A), then the translation refitted for OLAE's rotation; OP_POSE_OLAE_PASSES passes, each
-     *    placing the points from the previous pass's pose.  OLAE is solved relative to the last rotation
+     *    (ch. V.A); one pass, or two (OP_POSE_TWO_PASSES: the first's t refitted for its rotation, the
+     *    second placing the points from that pose); then 5b, the object-space Newton step (or, with
+     *    OP_POSE_NO_NEWTON, the translation refitted for OLAE's rotation).  OLAE is solved relative to the last rotation
      *    R0 (no CRP singularity): the placed points are turned by R0^T, R = R0 R'', t = R0 t''.
      *    The body side (centroid cb, centred points q, B = sum q q^T) and the refit's normal matrix
      *    depend only on which emitters are seen and on the bearings: set up once per frame. */
@@ -650,6 +809,7 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
         double cb[3] = {0, 0, 0}, B[9], q[3 * OP_POSE_MAX_POINTS], inv = 1.0 / nseen;
         double b00 = 0, b01 = 0, b02 = 0, b11 = 0, b12 = 0, b22 = 0;
         refit_frame F;
+        const int npass = (flags & OP_POSE_TWO_PASSES) ? 2 : 1, newton = !(flags & OP_POSE_NO_NEWTON);
         int pass;
         for (a = 0; a < nseen; ++a) {
             cb[0] += Ps[3 * a];
@@ -682,7 +842,7 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
             return 0;
         }
         refit_setup(bs, nseen, &F);
-        for (pass = 0; pass < ((flags & OP_POSE_ONE_PASS) ? 1 : OP_POSE_OLAE_PASSES); ++pass) {
+        for (pass = 0; pass < npass; ++pass) {
             /* placed points in the R0 frame: u_i = R0^T (r_i b_i) = r_i c_i with c_i = R0^T b_i and
              * r_i = (R0 P_i + t0) . b_i = P_i . c_i + t0 . b_i */
             double u[3 * OP_POSE_MAX_POINTS], cu[3] = {0, 0, 0}, A[9], C[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
@@ -734,7 +894,8 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
                 return 0;
             }
             mat3_mul(R0, Rp, Rn);
-            if (!refit_apply(&F, Ps, nseen, Rn, t0)) {
+            /* before the Newton step the refit is redundant (the step solves for t exactly) */
+            if ((newton && pass == npass - 1) || !refit_apply(&F, Ps, nseen, Rn, t0)) {
                 /* singular refit: OLAE's own t = R0 t'', t'' = cu - R'' cb */
                 for (i = 0; i < 3; ++i) tp[i] = cu[i] - (Rp[3 * i] * cb[0] + Rp[3 * i + 1] * cb[1] + Rp[3 * i + 2] * cb[2]);
                 for (i = 0; i < 3; ++i) t0[i] = R0[3 * i] * tp[0] + R0[3 * i + 1] * tp[1] + R0[3 * i + 2] * tp[2];
@@ -745,6 +906,8 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
             }
             for (k = 0; k < 9; ++k) R0[k] = Rn[k];
         }
+        /* 5b. one Gauss-Newton step on the object-space error (or, if its system is singular, the refit) */
+        if (newton && !newton_step(&F, q, nseen, cb, B, R0, t0)) refit_apply(&F, Ps, nseen, R0, t0);
     }
     for (k = 0; k < 9; ++k) R[k] = R0[k];
     for (k = 0; k < 3; ++k) t[k] = t0[k];

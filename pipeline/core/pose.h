@@ -22,13 +22,19 @@
  *     (a candidate's sum is abandoned once it reaches the best so far);
  *  5. OLAE inputs as thesis ch. V.A, for every seen emitter: p'_i = (X_i . b_i) b_i
  *     with X_i the P3P prediction; OLAE relative to the P3P rotation (no CRP
- *     singularity); unit weights;
- *     then t refitted for that R: argmin sum |(I - b b^T)(R P_i + t)|^2 (closed form);
- *     OP_POSE_OLAE_PASSES such passes (1 with OP_POSE_ONE_PASS), each placing the
- *     points from the last pose.  Once per frame: centroid and scatter B of the
- *     seen body points and the refit's 3x3 normal matrix (bearings only); per
- *     pass only the placed-point moments, one 3x3 CRP solve and the refit's
- *     right-hand side;
+ *     singularity); unit weights.  One such pass (two with OP_POSE_TWO_PASSES, the
+ *     second placing the points from the first pass's pose, its t refitted as
+ *     below).  Once per frame: centroid and scatter B of the seen body points
+ *     and the 3x3 normal matrix A = sum (I - b b^T) (bearings only);
+ *  5b. one Gauss-Newton step on the object-space error
+ *     sum |(I - b b^T)(R P_i + t)|^2 (Lu, Hager & Mjolsness 2000): linear in t and,
+ *     to first order, in a rotation about the target centroid; t eliminated
+ *     through A, a 3x3 solve for the rotation, R <- Cayley(w / 2) R.  The OLAE
+ *     hand-off iteration of step 5 converges to the same minimum only linearly
+ *     (noise study: 1 pass 0.021, 2: 0.016, 20: 0.0091 median SPEED score; one
+ *     pass + this step 0.0091).  Without it (OP_POSE_NO_NEWTON) t is refitted
+ *     for OLAE's R: argmin sum |(I - b b^T)(R P_i + t)|^2 (closed form); the
+ *     refit is also the fallback when the step's system is singular;
  *  6. optional (OP_POSE_GAUSS_NEWTON): Gauss-Newton on the tangent-plane bearing
  *     error r_i = (b_i x X_i) / (b_i . X_i) over every seen emitter (2 rows per point in
  *     a tangent frame of b_i, where r_i lies; normal equations by an unrolled Cholesky) (ch. V.H's
@@ -48,13 +54,12 @@
 #define OP_POSE_MAX_TRIPLES 64
 #define OP_POSE_TRIPLE_TRIES 3
 #define OP_POSE_GN_MAX_ITER 10
-/* OLAE hand-off passes (step 5): the first from the P3P pose, each further one from the last refined pose */
-#define OP_POSE_OLAE_PASSES 2
-
 /* flags of op_estimate_pose */
 #define OP_POSE_GAUSS_NEWTON 1
-/* one OLAE hand-off pass instead of OP_POSE_OLAE_PASSES (faster, a little less accurate under noise) */
-#define OP_POSE_ONE_PASS 2
+/* a second OLAE hand-off pass, placing the points from the first pass's pose (step 5) */
+#define OP_POSE_TWO_PASSES 2
+/* no object-space Newton step (step 5b): OLAE's rotation with the refitted t (faster, less accurate under noise) */
+#define OP_POSE_NO_NEWTON 4
 
 typedef struct {
     int i, j, k;            /* emitter indices; right angle at j */
