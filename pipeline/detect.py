@@ -63,6 +63,10 @@ class DetectConfig:
     body_contrast: a spot on a bright region (sunlit body) must exceed its local background by this fraction.
     cell: block size of the coarse pre-scan.
     max_blobs: keep at most this many blobs, the brightest (by flux) first.
+    split_rms: a fitted spot whose residual RMS exceeds this fraction of its amplitude (and 3 x the noise) is
+        suspected of hiding a second spot (a glint on top of an emitter) and refitted with one more Gaussian.
+    split_radius: pixels around a suspect spot that the split fit uses.
+    split_max_extra: at most this many spots are split off one suspect.
     """
 
     k_sigma: float = 6.0
@@ -83,6 +87,9 @@ class DetectConfig:
     group_distance: float = 7.0
     fit_radius: float = 3.0
     mosaic_pad: int = 8
+    split_rms: float = 0.06
+    split_radius: float = 4.0
+    split_max_extra: int = 2
 
 
 @dataclass
@@ -293,6 +300,8 @@ def detect(image: np.ndarray, windows=None, config: DetectConfig | None = None,
         rows.extend(list(r) for r in _detect_window(gray, rgb, b, st, cfg, W, H))
     if cfg.fit_radius > 0:
         _batch_fit(gray, rows, cfg, W, H)
+        if cfg.split_max_extra > 0 and cfg.split_rms > 0:
+            _split_merged(gray, rgb, rows, st, cfg, W, H)
     blobs = _to_blobs(rows, rgb is not None)
     if len(blobs) > 1:
         blobs = _dedupe(blobs)
@@ -583,18 +592,26 @@ def _refine(wf, rows, x0, y0, cfg):
         if any(rows[q][8] != "pending" for q in grp):
             continue
         if any(rows[q][6] for q in grp) or len(grp) > 4:
-            for q in grp:
-                rows[q][8] = "kept"
+            for q in grp:  # a long chain of spots: fitted (and split) later, see _split_merged
+                rows[q][8] = "kept" if any(rows[q][6] for q in grp) else "unfit"
+                if rows[q][8] == "unfit":
+                    _set_rms(rows[q], 1.0)
             continue
         if len(grp) == 1:
             rows[i][8] = "single"  # fitted with every other lone spot of the frame in one batch
             continue
         for q in grp:
             rows[q][8] = "fit"
-        pos = _fit_gaussians(wf, uv[grp], [rows[q][3] for q in grp], cfg.psf_sigma, cfg.fit_radius)
+        rms: list = []
+        pos = _fit_gaussians(wf, uv[grp], [rows[q][3] for q in grp], cfg.psf_sigma, cfg.fit_radius, rms_out=rms)
         if pos is not None:
             for q, p in zip(grp, pos):
                 rows[q][0], rows[q][1] = x0 + p[0], y0 + p[1]
+                _set_rms(rows[q], rms[0] / max(float(rows[q][3]), 1e-6))
+        else:  # the fit wandered off: the group is not the spots found (one hidden under another?)
+            for q in grp:
+                rows[q][8] = "unfit"
+                _set_rms(rows[q], 1.0)
 
 
 _DIAG7 = np.arange(7)
@@ -664,14 +681,289 @@ def _batch_fit(gray, rows, cfg, W, H, iters: int = 5):
         by += step[:, 6]
         if np.max(np.abs(du)) < 2e-3 and np.max(np.abs(dv)) < 2e-3:
             break
+    rel = np.sqrt(np.mean(res * res, axis=1)) / A  # residual RMS of the last iterate, fraction of the amplitude
+    imax = np.argmax(res, axis=1)  # where a second spot would be (fields 11-15 of the row, see _split_merged)
+    peak2 = np.zeros(k, bool)
+    bad = np.flatnonzero(rel > cfg.split_rms)
+    if bad.size:
+        peak2[bad] = _peaked_batch(gray, W, H, (cx + ox[imax])[bad], (cy + oy[imax])[bad], (cx + u)[bad],
+                                   (cy + v)[bad], A[bad], s[bad])
     for q, n in enumerate(idx):
         nu, nv = cx[q] + u[q], cy[q] + v[q]
         if np.isfinite(nu) and np.isfinite(nv) and abs(nu - rows[n][0]) <= 1.5 and abs(nv - rows[n][1]) <= 1.5:
             rows[n][0], rows[n][1] = float(nu), float(nv)
         rows[n][8] = "fit"
+        _set_rms(rows[n], float(rel[q]), float(rel[q] * A[q]))
+        rows[n].extend([float(A[q]), float(s[q]), float(cx[q] + ox[imax[q]]), float(cy[q] + oy[imax[q]]),
+                        bool(peak2[q])])
 
 
-def _fit_gaussians(img, uv0, amp0, sigma0, R, iters: int = 6, plane: bool = True):
+def _set_rms(row, rel: float, absolute: float | None = None):
+    """Row fields 9, 10: the spot fit's residual RMS as a fraction of its amplitude, and in DN."""
+    if absolute is None:
+        absolute = rel * float(row[3])
+    while len(row) < 11:
+        row.append(float("nan"))
+    row[9], row[10] = rel, absolute
+
+
+def _fit_spots(z, X, Y, u, v, A, s, iters: int = 12, fixed=None):
+    """k Gaussians (shared width) plus a background plane fitted to the fixed pixel set ``(X, Y, z)`` by
+    Levenberg-Marquardt (a step that raises the cost is refused and the damping raised).  ``fixed`` (k,)
+    bool: spots whose position is held (their centre lies outside the pixels: only their wings are seen).
+    Returns (u, v, A, s, rms, residual) or None."""
+    k = len(u)
+    hold = np.zeros(k, bool) if fixed is None else np.asarray(fixed, bool)
+    p = np.concatenate([np.asarray(u, float), np.asarray(v, float), np.maximum(np.asarray(A, float), 1e-6),
+                        [float(s), 0.0, 0.0, 0.0]])
+    npar = p.size
+    if z.size < npar + 3:
+        return None
+    xc, yc = float(X.mean()), float(Y.mean())
+    Xo, Yo = X - xc, Y - yc
+
+    def model(p):
+        u, v, A, s = p[:k], p[k:2 * k], p[2 * k:3 * k], p[3 * k]
+        dx = X[:, None] - u[None]
+        dy = Y[:, None] - v[None]
+        r2 = dx * dx + dy * dy
+        g = np.exp(-r2 / (2 * s * s))
+        return z - (g @ A + p[3 * k + 1] + p[3 * k + 2] * Xo + p[3 * k + 3] * Yo), g, dx, dy, r2
+
+    J = np.empty((z.size, npar))
+    J[:, 3 * k + 1] = 1.0
+    J[:, 3 * k + 2] = Xo
+    J[:, 3 * k + 3] = Yo
+    res, g, dx, dy, r2 = model(p)
+    cost = float(res @ res)
+    lam = 1e-3
+    for _ in range(iters):
+        u, v, A, s = p[:k], p[k:2 * k], p[2 * k:3 * k], p[3 * k]
+        Ag = g * A[None]
+        J[:, :k] = Ag * dx / (s * s)
+        J[:, k:2 * k] = Ag * dy / (s * s)
+        J[:, 2 * k:3 * k] = g
+        J[:, 3 * k] = (Ag * r2).sum(axis=1) / s ** 3
+        if hold.any():
+            J[:, :k][:, hold] = 0.0
+            J[:, k:2 * k][:, hold] = 0.0
+        JtJ = J.T @ J
+        Jtr = J.T @ res
+        d = np.diag(JtJ).copy()
+        for _try in range(6):
+            M = JtJ + lam * np.diag(np.maximum(d, 1e-9))
+            try:
+                step = np.linalg.solve(M, Jtr)
+            except np.linalg.LinAlgError:
+                return None
+            if not np.all(np.isfinite(step)):
+                return None
+            if hold.any():
+                step[:k][hold] = 0.0
+                step[k:2 * k][hold] = 0.0
+            q = p + step
+            q[:2 * k] = p[:2 * k] + np.clip(step[:2 * k], -1.0, 1.0)
+            q[2 * k:3 * k] = np.maximum(q[2 * k:3 * k], 1e-6)
+            q[3 * k] = min(max(q[3 * k], 0.5), 3.0)
+            r_new = model(q)
+            c_new = float(r_new[0] @ r_new[0])
+            if c_new <= cost:
+                break
+            lam *= 10.0
+        else:
+            break
+        conv = cost - c_new <= 1e-6 * cost
+        p, (res, g, dx, dy, r2), cost = q, r_new, c_new
+        lam = max(lam / 3.0, 1e-7)
+        if conv:
+            break
+    plane = p[3 * k + 1] + p[3 * k + 2] * Xo + p[3 * k + 3] * Yo
+    return p[:k], p[k:2 * k], p[2 * k:3 * k], float(p[3 * k]), float(np.sqrt(cost / z.size)), res, plane
+
+
+def _peaked(gray, W: int, H: int, x: float, y: float, u, v, A, s: float, core_r: float,
+            climb: float = 0.0) -> bool:
+    """Is the frame, less the Gaussian spots (u, v, A, s), a peak at (x, y): its values within ``core_r``
+    (median) above every value 2 to 3.5 px away?  A spot is; a sunlit body's corner or edge (a step) is not.
+    Read from the frame, not the fit's disk, so the step's far side is seen.  ``climb`` > 0: test at the
+    highest pixel within that distance of (x, y) instead."""
+    cx, cy = int(round(x)), int(round(y))
+    x0, x1, y0, y1 = max(cx - 4, 0), min(cx + 5, W), max(cy - 4, 0), min(cy + 5, H)
+    if x1 - x0 < 3 or y1 - y0 < 3:
+        return False
+    Yg, Xg = np.mgrid[y0:y1, x0:x1]
+    Xg, Yg = Xg.ravel().astype(float), Yg.ravel().astype(float)
+    part = np.asarray(gray[y0:y1, x0:x1], dtype=np.float64).ravel()
+    if len(u):
+        g = np.exp(-((Xg[:, None] - np.asarray(u)[None]) ** 2 + (Yg[:, None] - np.asarray(v)[None]) ** 2) / (2 * s * s))
+        part = part - g @ np.asarray(A, float)
+    dn = np.hypot(Xg - x, Yg - y)
+    if climb > 0:
+        j = int(np.argmax(np.where(dn <= climb, part, -np.inf)))
+        x, y = Xg[j], Yg[j]
+        dn = np.hypot(Xg - x, Yg - y)
+    core, ring = part[dn <= core_r], part[(dn >= 2.0) & (dn <= 3.5)]
+    return bool(core.size) and (ring.size == 0 or float(np.median(core)) > float(ring.max()))
+
+
+_WIN9 = np.mgrid[-4:5, -4:5].reshape(2, -1)  # (dy, dx) offsets of a 9 x 9 window
+
+
+def _peaked_batch(gray, W: int, H: int, x, y, u, v, A, s, climb: float = 1.5) -> np.ndarray:
+    """:func:`_peaked` for many lone spots at once (one spot each subtracted, core = one pixel, after a
+    climb of ``climb`` px).  Spots whose window leaves the frame get True (the per-spot path decides)."""
+    xi, yi = np.rint(x).astype(int), np.rint(y).astype(int)
+    ok = (xi >= 4) & (yi >= 4) & (xi < W - 4) & (yi < H - 4)
+    out = np.ones(len(xi), bool)
+    if not ok.any():
+        return out
+    xi, yi, u, v, A, s = xi[ok], yi[ok], u[ok], v[ok], A[ok], s[ok]
+    dy, dx = _WIN9
+    Yw = yi[:, None] + dy[None]
+    Xw = xi[:, None] + dx[None]  # (m, 81)
+    z = np.asarray(gray[Yw, Xw] if not isinstance(gray, _WindowGray) else
+                   _gray(gray.rgb[Yw, Xw]), dtype=np.float64)
+    part = z - A[:, None] * np.exp(-((Xw - u[:, None]) ** 2 + (Yw - v[:, None]) ** 2) / (2 * (s * s)[:, None]))
+    d0 = np.hypot(dx, dy)
+    j = np.argmax(np.where(d0[None] <= climb, part, -np.inf), axis=1)
+    px, py = dx[j], dy[j]
+    dn = np.hypot(dx[None] - px[:, None], dy[None] - py[:, None])
+    ring = np.where((dn >= 2.0) & (dn <= 3.5), part, -np.inf).max(axis=1)
+    out[np.flatnonzero(ok)] = part[np.arange(len(j)), j] > ring
+    return out
+
+
+def _take_fit(rows, mem, hold, fit, cols, max_move: float) -> None:
+    """Members of a joint fit whose position was free take its result (moved at most ``max_move``)."""
+    u, v, A, s, rms = fit[:5]
+    flux = A * 2 * np.pi * s * s
+    for j, q in enumerate(mem):
+        r = rows[q]
+        if hold[j] or r[6] or np.hypot(u[j] - r[0], v[j] - r[1]) > max_move:
+            continue
+        r[0], r[1], r[2], r[3] = float(u[j]), float(v[j]), float(flux[j]), float(A[j])
+        if cols is not None:
+            r[7] = cols[j]
+        r[8] = "fit"
+        _set_rms(r, rms / max(float(A[j]), 1e-6), rms)
+
+
+def _split_merged(gray, rgb, rows, st: FrameStats, cfg: DetectConfig, W: int, H: int) -> None:
+    """Spots hiding a second one: a sun glint that lands within a couple of pixels of an emitter merges
+    with it into one peak (the pair, or a chain of three, is no 3x3 local maximum apart, and the background
+    opening may even take a chain for a body edge), so the centroid is pulled towards the glint and the
+    colour is a mixture.  Such a spot fits one Gaussian badly (residual RMS above ``split_rms`` of its
+    amplitude, and above 3 x the noise, or a clipped top): the pixels within ``split_radius`` of it are
+    refitted with every spot whose light reaches them plus one more Gaussian started at the largest residual,
+    up to ``split_max_extra`` times; the extra spot is kept only if it explains the pixels far better (RMS
+    down to 0.6 x or less), is above the detection threshold, inside the disk, and at least a pixel from
+    every other spot.  The suspect and the spots split off it get their positions from the joint fit and,
+    in RGB, their own colours (per-channel amplitudes at the fitted shapes), so an emitter under a white
+    glint keeps its code.  Clipped pixels are left out of the fit."""
+    thr = max(cfg.k_sigma * st.noise, cfg.min_contrast * st.full_scale)
+    floor = 3 * max(st.noise, 0.5)
+    # suspects: a poor fit, or a clipped top (a glint on an emitter often saturates the pair's peak; those
+    # spots were not fitted at all)
+    sus = [n for n, r in enumerate(rows) if r[6] or (len(r) > 10 and r[9] > cfg.split_rms and r[10] > floor)]
+    if not sus:
+        return
+    Rs = float(cfg.split_radius)
+    Ri = int(np.ceil(Rs))
+    reach = Rs + 3.0 * float(cfg.psf_sigma)
+    for n in sus:
+        c = np.array(rows[n][:2], float)
+        if not np.all(np.isfinite(c)):
+            continue
+        r = rows[n]
+        if len(r) > 15 and not r[15]:
+            continue  # a lone spot whose misfit is no second spot (the body's corner or edge next to it)
+        allp = np.array([r[:2] for r in rows], float)
+        dist = np.hypot(allp[:, 0] - c[0], allp[:, 1] - c[1])
+        mem = [n] + [q for q in np.flatnonzero(dist <= reach).tolist() if q != n]
+        cx, cy = int(round(c[0])), int(round(c[1]))
+        x0, x1 = max(cx - Ri, 0), min(cx + Ri + 1, W)
+        y0, y1 = max(cy - Ri, 0), min(cy + Ri + 1, H)
+        if x1 - x0 < 3 or y1 - y0 < 3:
+            continue
+        Yg, Xg = np.mgrid[y0:y1, x0:x1]
+        zg = np.asarray(gray[y0:y1, x0:x1], dtype=np.float64)
+        sel = ((Xg - c[0]) ** 2 + (Yg - c[1]) ** 2 <= Rs * Rs + 0.5) & (zg < st.full_scale - 0.5)
+        X, Y, z = Xg[sel].astype(float), Yg[sel].astype(float), zg[sel]
+        P = allp[mem]
+        hold = np.hypot(P[:, 0] - c[0], P[:, 1] - c[1]) > Rs
+        fit = _fit_spots(z, X, Y, P[:, 0], P[:, 1], [max(float(rows[q][3]), 1.0) for q in mem],
+                         float(cfg.psf_sigma), fixed=hold)
+        if fit is None:
+            continue
+        if not (fit[4] > cfg.split_rms * max(float(rows[n][3]), 1e-6) and fit[4] > floor):
+            if rows[n][8] == "unfit":  # never fitted (a chain of spots, or its group fit failed): take this one
+                _take_fit(rows, mem, hold, fit, None, 1.5)
+            continue
+        accepted = None
+        for _ in range(int(cfg.split_max_extra)):
+            u, v, A, s, rms, res, plane = fit
+            if accepted is not None and rms <= cfg.split_rms * float(A[~hold].max()):
+                break  # the pixels are explained now: do not split the spots themselves
+            i = int(np.argmax(res))
+            if not res[i] > thr:
+                break
+            # what the spots leave (the plane kept) must peak there, or it is the body's corner or edge, a step
+            if not _peaked(gray, W, H, X[i], Y[i], u, v, A, s, 0.5):
+                break
+            # restart the width at the PSF's: one Gaussian stretched over two spots is too wide
+            hold = np.r_[hold, False]
+            new = _fit_spots(z, X, Y, np.r_[u, X[i]], np.r_[v, Y[i]], np.r_[A, res[i]], float(cfg.psf_sigma),
+                             fixed=hold)
+            if new is None:
+                break
+            u2, v2, A2, s2, rms2, res2, plane2 = new
+            # the new spot must be a peak of what the other spots leave (the plane kept): within a pixel of its
+            # centre above everything 2 px or more away (a sunlit body's corner or edge next to an emitter
+            # lowers the residual as much, but as a step, not a peak)
+            if not _peaked(gray, W, H, u2[-1], v2[-1], u2[:-1], v2[:-1], A2[:-1], s2, 1.0):
+                break
+            others = np.vstack([allp, np.stack([u2[:-1], v2[:-1]], axis=1)])
+            gap = np.hypot(others[:, 0] - u2[-1], others[:, 1] - v2[-1])
+            gap[mem] = np.inf  # the members' own (old) positions: compared with their refitted ones above
+            own = np.hypot(u2[:-1] - u2[-1], v2[:-1] - v2[-1])
+            ok = (rms2 <= 0.6 * rms and A2[-1] >= thr and 0.6 <= s2 <= 2.5 and own.min() >= 1.0
+                  and gap.min() >= 1.0 and np.hypot(u2[-1] - c[0], v2[-1] - c[1]) <= Rs
+                  and np.hypot(u2[0] - c[0], v2[0] - c[1]) <= Rs)
+            if not ok:
+                break
+            fit = new
+            accepted = new
+        if accepted is None:
+            if rows[n][8] == "unfit":
+                _take_fit(rows, mem, hold, fit, None, 1.5)
+            continue
+        u, v, A, s, rms = accepted[:5]
+        k = len(u)
+        ex = list(range(len(mem), k))  # the spots split off
+        cols = None
+        if rgb is not None:
+            # per-channel amplitudes at the fitted shapes (linear least squares with a plane per channel)
+            g = np.exp(-((X[:, None] - u[None]) ** 2 + (Y[:, None] - v[None]) ** 2) / (2 * s * s))
+            M = np.column_stack([g, np.ones_like(X), X - X.mean(), Y - Y.mean()])
+            Zc = np.asarray(rgb[y0:y1, x0:x1, :3], dtype=np.float64)[sel]  # (P, 3)
+            coef = np.maximum(np.linalg.lstsq(M, Zc, rcond=None)[0][:k], 0.0)  # (k, 3)
+            mx = coef.max(axis=1, keepdims=True)
+            cols = np.where(mx > 0, coef / np.where(mx > 0, mx, 1), 1.0)
+        flux = A * 2 * np.pi * s * s
+        for j, q in enumerate(mem):  # the members inside the disk (the suspect first) take the joint fit
+            if hold[j] or rows[q][6]:
+                continue
+            r = rows[q]
+            r[0], r[1], r[2], r[3] = float(u[j]), float(v[j]), float(flux[j]), float(A[j])
+            if cols is not None:
+                r[7] = cols[j]
+            _set_rms(r, rms / max(float(A[j]), 1e-6), rms)
+        for j in ex:
+            rows.append([float(u[j]), float(v[j]), float(flux[j]), float(A[j]), int(round(2 * np.pi * s * s)), 1.0,
+                         False, None if cols is None else cols[j], "split", float("nan"), float("nan")])
+
+
+def _fit_gaussians(img, uv0, amp0, sigma0, R, iters: int = 6, plane: bool = True, rms_out: list | None = None):
     """Joint least-squares fit of k Gaussian spots (shared width) plus a background plane to ``img``.
 
     uv0 (k, 2) start positions (x, y) in window pixels; pixels farther than R from every start
@@ -737,6 +1029,8 @@ def _fit_gaussians(img, uv0, amp0, sigma0, R, iters: int = 6, plane: bool = True
     out = np.stack([u, v], axis=1)
     if not np.all(np.isfinite(out)) or np.any(np.abs(out - uv0) > 1.5):
         return None
+    if rms_out is not None:
+        rms_out.append(float(np.sqrt(np.mean(res * res))))
     return out
 
 

@@ -301,10 +301,12 @@ def expected_visible(target: Target, R: np.ndarray, t: np.ndarray, camera: Camer
 def associate(target: Target, camera: Camera, uv: np.ndarray, R, t, gate_px: float,
               comp: np.ndarray | None = None, frame_index: int | None = None,
               cone_margin_deg: float = 10.0, pred_uv: np.ndarray | None = None,
-              visible: np.ndarray | None = None) -> np.ndarray:
+              visible: np.ndarray | None = None, shift_check: bool = True) -> np.ndarray:
     """blob_of (N,): for each emitter predicted visible at pose (R, t), the nearest blob within gate_px,
     each blob used once (closest pairs first).  ``pred_uv`` (N, 2) and ``visible`` (N,), when the caller
-    has them for this pose already, save projecting again."""
+    has them for this pose already, save projecting again.  ``shift_check``: when the nearest pairs agree on
+    a common shift of more than a quarter of the gate, match again around the shifted prediction with half
+    the gate (at least 1.5 px)."""
     N = len(target)
     blob_of = np.full(N, -1)
     uv = np.asarray(uv, float).reshape(-1, 2)
@@ -321,6 +323,23 @@ def associate(target: Target, camera: Camera, uv: np.ndarray, R, t, gate_px: flo
     if comp is not None:
         d[~comp.T] = np.inf
     d[~np.isfinite(d)] = np.inf
+    if shift_check and np.isfinite(gate_px) and gate_px > 1.5:
+        # the prediction is off mostly by a common image shift (a pose a frame old): estimate that shift from
+        # the nearest pairs and match again around the shifted prediction with half the gate, so a glint that
+        # happens to sit near an emitter's unshifted prediction (a hidden one the prediction calls visible)
+        # is not taken for it when the emitters themselves moved by a pixel or two
+        near = d.argmin(axis=1)
+        okn = np.isfinite(d[np.arange(N), near]) & (d[np.arange(N), near] <= gate_px)
+        if okn.sum() >= 3:
+            sh = np.median(uv[near[okn]] - pred[okn], axis=0)
+            if float(np.hypot(*sh)) > 0.25 * gate_px:
+                pred = pred + sh
+                d = np.linalg.norm(pred[:, None, :] - uv[None, :, :], axis=-1)
+                d[~vis] = np.inf
+                if comp is not None:
+                    d[~comp.T] = np.inf
+                d[~np.isfinite(d)] = np.inf
+                gate_px = max(0.5 * gate_px, 1.5)
     if len(uv) <= N and np.all(np.sum(d <= gate_px, axis=0) <= 1) and np.all(np.sum(d <= gate_px, axis=1) <= 1):
         # every emitter has at most one blob in its gate and vice versa (the usual tracked frame)
         e, b = np.nonzero(d <= gate_px)
@@ -436,8 +455,12 @@ def search(target: Target, camera: Camera, uv: np.ndarray, bearings: np.ndarray,
         return Labelling(np.full(N, -1), hypotheses=total)
     best = pool[0]
     # ambiguity: equally good refined labellings that differ (symmetric targets)
+    # (two labellings that give every blob they share the same emitter are not a symmetric ambiguity: they
+    # only differ in which of two nearly coincident spots, an emitter and a glint on top of it, one emitter
+    # takes)
     ties = [c for c in pool[1:] if c["inliers"] == best["inliers"] and c["missing"] == best["missing"]
-            and c["rms"] <= 1.5 * best["rms"] + 0.05 * gate and not np.array_equal(c["blob_of"], best["blob_of"])]
+            and c["rms"] <= 1.5 * best["rms"] + 0.05 * gate
+            and _identity_conflict(c["blob_of"], best["blob_of"], xy_all, gate)]
     amb = bool(ties)
     if amb and prior is not None:
         R0 = np.asarray(prior[0])
@@ -446,6 +469,22 @@ def search(target: Target, camera: Camera, uv: np.ndarray, bearings: np.ndarray,
         best = allc[int(np.argmin(ang))]
     return Labelling(best["blob_of"], best["R"], best["t"], int(best["inliers"]), int(best["missing"]),
                      float(best["rms"] * f), total, "search", amb)
+
+
+def _identity_conflict(bo1: np.ndarray, bo2: np.ndarray, xy: np.ndarray, same: float) -> bool:
+    """Do two labellings name the same spot differently?  True when a blob labelled by both gets different
+    emitters, or an emitter labelled by both gets blobs more than ``same`` apart (normalised coordinates:
+    distinct spots, not a spot and a glint merged into it)."""
+    e1 = np.flatnonzero(bo1 >= 0)
+    name1 = dict(zip(bo1[e1].tolist(), e1.tolist()))
+    for e in np.flatnonzero(bo2 >= 0).tolist():
+        b = int(bo2[e])
+        if b in name1 and name1[b] != e:
+            return True
+        b1 = int(bo1[e])
+        if b1 >= 0 and b1 != b and float(np.hypot(*(xy[b1] - xy[b]))) > same:
+            return True
+    return False
 
 
 def _refine_candidates(target, camera, xy_all, bearings, comp, cands, cfg, frame_index):
