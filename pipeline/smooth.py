@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SmoothConfig", "Observation", "smooth_poses"]
+__all__ = ["SmoothConfig", "Observation", "smooth_poses", "bearing_residuals"]
 
 
 @dataclass
@@ -59,10 +59,18 @@ class Observation:
 # ------------------------------------------------------------------ SO(3) helpers (vectorised)
 
 def _hat(v):
+    """(..., 3) -> (..., 3, 3) cross-product matrices."""
     S = np.zeros(v.shape[:-1] + (3, 3))
     S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
     S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
     return S
+
+
+def _cross(a, b):
+    """Row-wise cross product of (n, 3) arrays (np.cross costs ~10x more on a handful of rows)."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
 
 
 def _exp(w):
@@ -106,13 +114,13 @@ def _jl_inv(w):
 
 # ------------------------------------------------------------------ costs
 
-def _data_residuals(P, b, R, t):
+def bearing_residuals(P, b, R, t):
     """Bearing residuals r = (b x X) / (b . X) and their Jacobian (m, 3, 6) for the left perturbation
     R <- exp(d) R, t <- t + e; R, t one pose or one per point."""
     Y = np.einsum("mij,mj->mi", R, P) if R.ndim == 3 else P @ R.T
     X = Y + t
     z = np.einsum("ij,ij->i", b, X)
-    r = np.cross(b, X) / z[:, None]
+    r = _cross(b, X) / z[:, None]
     D = (_hat(b) - r[:, :, None] * b[:, None, :]) / z[:, None, None]
     J = np.concatenate([-(D @ _hat(Y)), D], axis=2)
     return r, J, z
@@ -123,7 +131,7 @@ def _frame_chi2(o: Observation, R, t, inv_var) -> float:
     z = np.einsum("ij,ij->i", o.b, X)
     if np.any(z <= 0):
         return float("inf")
-    r = np.cross(o.b, X) / z[:, None]
+    r = _cross(o.b, X) / z[:, None]
     return float((r * r).sum() * inv_var)
 
 
@@ -156,7 +164,7 @@ def _assemble(stacked, Rs, ts, dt, w_rot, w_tr, inv_var, active):
     H2 = np.zeros((n, 6, 6))  # block (k, k-2)
     g = np.zeros((n, 6))
     use = active[fi]
-    r, J, z = _data_residuals(P[use], b[use], Rs[fi[use]], ts[fi[use]])
+    r, J, z = bearing_residuals(P[use], b[use], Rs[fi[use]], ts[fi[use]])
     if np.any(z <= 0):
         return Hd, H1, H2, g, float("inf")
     np.add.at(Hd, fi[use], inv_var * (np.swapaxes(J, 1, 2) @ J))

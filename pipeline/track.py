@@ -46,6 +46,7 @@ from .camera import Camera
 from .detect import Blobs, DetectConfig, detect, windows_around
 from .label import (LabelConfig, Labelling, associate, code_compatibility, expected_visible, label_by_codes,
                     search)
+from .smooth import _cross, bearing_residuals
 from .target import Target
 
 __all__ = ["TrackConfig", "Tracker", "FrameResult", "run_track", "add_parser"]
@@ -105,21 +106,6 @@ def _exp_so3(w):
     return cv2.Rodrigues(np.asarray(w, float).reshape(3, 1))[0]
 
 
-def _skew(v):
-    """(n, 3) -> (n, 3, 3) cross-product matrices."""
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
-    return S
-
-
-def _cross(a, b):
-    """Row-wise cross product of (n, 3) arrays (np.cross costs ~10x more on a handful of rows)."""
-    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
-    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
-
-
 def _bearing_cost(P, b, R, t) -> float:
     """Sum of squared r_i = (b_i x X_i) / (b_i . X_i), X_i = R P_i + t (the solver's Gauss-Newton cost)."""
     X = P @ R.T + t
@@ -134,19 +120,10 @@ def _gn_bearing(P, b, R, t, iters: int = 6):
     """Gauss-Newton on the bearing cost of :func:`_bearing_cost`, all points at once (the solver's
     per-point NumPy reference does the same in a loop); steps that raise the cost are refused."""
     cost = _bearing_cost(P, b, R, t)
-    Bx = _skew(b)
-    n = len(P)
-    J = np.empty((n, 3, 6))
     for _ in range(iters):
         if not np.isfinite(cost):
             break
-        Y = P @ R.T
-        X = Y + t
-        z = (b * X).sum(axis=1)
-        res = _cross(b, X) / z[:, None]
-        D = (Bx - res[:, :, None] * b[:, None, :]) / z[:, None, None]
-        J[:, :, :3] = -(D @ _skew(Y))
-        J[:, :, 3:] = D
+        res, J, _ = bearing_residuals(P, b, R, t)
         Jf = J.reshape(-1, 6)
         try:
             dx = np.linalg.solve(Jf.T @ Jf, -(Jf.T @ res.ravel()))
