@@ -6,7 +6,7 @@ the best fit of one frame's centroids may sit 10-25 degrees from the truth (issu
 close frames of the same sequence fix the attitude to a tenth of a degree, and a cooperating
 cubesat turns smoothly.  The smoother finds the maximum a posteriori trajectory under
 
-* the detections: the bearing residual of :func:`pipeline.track._bearing_cost` of every
+* the detections: the bearing residual of :func:`bearing_cost` of every
   labelled emitter, with a noise level estimated from the per-frame fits' residuals;
 * a constant-velocity motion model in the camera frame: the rotation rate
   ``log(R_k R_{k-1}^T) / dt`` and the velocity ``(t_k - t_{k-1}) / dt`` each do a random walk
@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SmoothConfig", "Observation", "smooth_poses", "bearing_residuals"]
+__all__ = ["SmoothConfig", "Observation", "smooth_poses", "bearing_cost", "bearing_residuals"]
 
 
 @dataclass
@@ -108,6 +108,7 @@ def _jl_inv(w):
     K = _hat(w)
     small = th < 1e-5
     ths = np.where(small, 1.0, th)
+    # the clamp only keeps the expression finite at pi; a frame-to-frame turn is far below that
     c = np.where(small, 1.0 / 12, (1 / ths ** 2) - (1 + np.cos(ths)) / (2 * ths * np.sin(np.minimum(ths, 3.1))))
     return np.eye(3) - 0.5 * K + c * (K @ K)
 
@@ -126,13 +127,19 @@ def bearing_residuals(P, b, R, t):
     return r, J, z
 
 
-def _frame_chi2(o: Observation, R, t, inv_var) -> float:
-    X = o.P @ R.T + t
-    z = np.einsum("ij,ij->i", o.b, X)
+def bearing_cost(P, b, R, t) -> float:
+    """Sum of squared r_i = (b_i x X_i) / (b_i . X_i), X_i = R P_i + t (the solver's Gauss-Newton cost);
+    inf if a point is behind the camera."""
+    X = P @ R.T + t
+    z = (b * X).sum(axis=1)
     if np.any(z <= 0):
         return float("inf")
-    r = _cross(o.b, X) / z[:, None]
-    return float((r * r).sum() * inv_var)
+    r = _cross(b, X) / z[:, None]
+    return float((r * r).sum())
+
+
+def _frame_chi2(o: Observation, R, t, inv_var) -> float:
+    return bearing_cost(o.P, o.b, R, t) * inv_var
 
 
 def _motion_weights(times, cfg):

@@ -46,7 +46,7 @@ from .camera import Camera
 from .detect import Blobs, DetectConfig, detect, windows_around
 from .label import (LabelConfig, Labelling, associate, code_compatibility, expected_visible, label_by_codes,
                     search)
-from .smooth import _cross, bearing_residuals
+from .smooth import bearing_cost as _bearing_cost, bearing_residuals
 from .target import Target
 
 __all__ = ["TrackConfig", "Tracker", "FrameResult", "run_track", "add_parser"]
@@ -104,16 +104,6 @@ def _exp_so3(w):
     import cv2
 
     return cv2.Rodrigues(np.asarray(w, float).reshape(3, 1))[0]
-
-
-def _bearing_cost(P, b, R, t) -> float:
-    """Sum of squared r_i = (b_i x X_i) / (b_i . X_i), X_i = R P_i + t (the solver's Gauss-Newton cost)."""
-    X = P @ R.T + t
-    z = (b * X).sum(axis=1)
-    if np.any(z <= 0):
-        return float("inf")
-    r = _cross(b, X) / z[:, None]
-    return float((r * r).sum())
 
 
 def _gn_bearing(P, b, R, t, iters: int = 6):
