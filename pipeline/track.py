@@ -611,13 +611,13 @@ def smooth_outputs(out: str, seq, cfg) -> dict:
         for rec in csv.DictReader(fh):
             dets.setdefault(int(rec["frame"]), []).append((rec["id"], float(rec["u"]), float(rec["v"])))
     index = {e: i for i, e in enumerate(tgt.ids)}
+    points = {k: (np.array([(u, v) for _, u, v in d]), tgt.positions[[index[e] for e, _, _ in d]])
+              for k, d in dets.items()}  # frame -> (labelled pixels, their emitters' body positions)
     obs, which = [], []
     for j, r in enumerate(posed):
-        d = dets.get(r["frame"], [])
-        if r["status"] != "ok" or len(d) < 3:
+        uv, P = points.get(r["frame"], (np.empty((0, 2)), np.empty((0, 3))))
+        if r["status"] != "ok" or len(uv) < 3:
             continue
-        uv = np.array([(u, v) for _, u, v in d])
-        P = tgt.positions[[index[e] for e, _, _ in d]]
         obs.append(Observation(float(stamps[j]), P, cam.bearings(uv), Rs[j], ts[j]))
         which.append(j)
     R_s, t_s, done, info = smooth_poses(obs, float(cam.K[0, 0]), cfg)
@@ -643,9 +643,7 @@ def smooth_outputs(out: str, seq, cfg) -> dict:
         r["frame_trans_err_rel"] = r.get("trans_err_rel", float("nan"))
         if not smoothed[j]:
             continue
-        d = dets[r["frame"]]
-        uv = np.array([(u, v) for _, u, v in d])
-        P = tgt.positions[[index[e] for e, _, _ in d]]
+        uv, P = points[r["frame"]]
         err = np.linalg.norm(cam.project(P @ R_new[j].T + t_new[j]) - uv, axis=1)
         r["residual_px"] = float(np.sqrt(np.mean(err ** 2)))
         k = r["frame"]
