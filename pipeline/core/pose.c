@@ -205,6 +205,7 @@ typedef struct {
     double E[9];                             /* rows e1, e2, e3 */
     double x[OP_POSE_MAX_POINTS], y[OP_POSE_MAX_POINTS], z[OP_POSE_MAX_POINTS], s2[OP_POSE_MAX_POINTS];
     double adj[6], inv;                      /* adjugate (00 01 02 11 12 22) and 1 / det of the normal matrix */
+    double ai[6];                            /* adj * inv: the inverse (upper triangle, same order) */
 } refit_frame;
 
 static void refit_setup(const double *bs, int ns, refit_frame *F)
@@ -262,6 +263,7 @@ static void refit_setup(const double *bs, int ns, refit_frame *F)
     tr = A[0] + A[3] + A[5];
     if (!(det > 1e-15 * tr * tr * tr)) return;
     F->inv = 1.0 / det;
+    for (k = 0; k < 6; ++k) F->ai[k] = F->adj[k] * F->inv;
     F->ok = 1;
 }
 
@@ -308,15 +310,16 @@ static int refit_apply(const refit_frame *restrict F, const double *restrict Ps,
  * Everything is formed in the refit frame E (e3 along the mean bearing, 1 - z^2 as x^2 + y^2), where a
  * small far target's depth direction keeps its accuracy.  Returns 1, or 0 with R, t unchanged. */
 static int newton_step(const refit_frame *restrict F, const double *restrict q, int ns, const double *restrict cb,
-                       const double *restrict B, double *restrict R, double *restrict t)
+                       double *restrict R, double *restrict t)
 {
-    double RE[9], M[9], Yb[3 * OP_POSE_MAX_POINTS], Cb[3 * OP_POSE_MAX_POINTS], Tc[3], T0, T1, T2;
+    double RE[9], Yb[3 * OP_POSE_MAX_POINTS], Cb[3 * OP_POSE_MAX_POINTS], Tc[3], T0, T1, T2;
     double gw0 = 0, gw1 = 0, gw2 = 0, gT0 = 0, gT1 = 0, gT2 = 0;
     double scc00 = 0, scc01 = 0, scc02 = 0, scc11 = 0, scc12 = 0, scc22 = 0;
     double k00 = 0, k01 = 0, k02 = 0, k10 = 0, k11 = 0, k12 = 0, k20 = 0, k21 = 0, k22 = 0;
     double Z[9], S00, S01, S02, S11, S12, S22, zg0, zg1, zg2, r0, r1, r2, a00, a01, a02, a11, a12, a22;
     double det, tr, iv, w0, w1, w2, d0, d1, d2, wc[3], dc[3], Rn[9], g2, ic, gx, gy, gz, Q[9], ty;
-    const double *E = F->E, *a = F->adj, inv = F->inv;
+    double y00 = 0, y01 = 0, y02 = 0, y11 = 0, y12 = 0, y22 = 0;
+    const double *E = F->E, *a = F->ai;
     int i, r;
     if (!F->ok) return 0;
     mat3_mul(E, R, RE);
@@ -325,7 +328,7 @@ static int newton_step(const refit_frame *restrict F, const double *restrict q, 
     T0 = E[0] * Tc[0] + E[1] * Tc[1] + E[2] * Tc[2];
     T1 = E[3] * Tc[0] + E[4] * Tc[1] + E[5] * Tc[2];
     T2 = E[6] * Tc[0] + E[7] * Tc[1] + E[8] * Tc[2];
-    /* three short loops rather than one with 21 accumulators (x86-64 has 16 registers) */
+    /* four short loops rather than one with 27 accumulators (x86-64 has 16 registers) */
     for (i = 0; i < ns; ++i) {
         const double *qi = q + 3 * i;
         const double x = F->x[i], y = F->y[i], z = F->z[i];
@@ -371,27 +374,28 @@ static int newton_step(const refit_frame *restrict F, const double *restrict q, 
         k21 += c2 * y;
         k22 += c2 * z;
     }
-    /* sum Y Y^T = (E R) B (E R)^T: M = RE B, then the upper triangle of M RE^T */
-    mat3_mul(RE, B, M);
+    for (i = 0; i < ns; ++i) {
+        const double Y0 = Yb[3 * i], Y1 = Yb[3 * i + 1], Y2 = Yb[3 * i + 2];
+        y00 += Y0 * Y0;
+        y01 += Y0 * Y1;
+        y02 += Y0 * Y2;
+        y11 += Y1 * Y1;
+        y12 += Y1 * Y2;
+        y22 += Y2 * Y2;
+    }
     /* Z = A^-1 K^T (A^-1 = adj / det, symmetric); column r of K^T is row r of K */
 #define POSE_ZCOL(r, q0, q1, q2)                                  \
-    Z[r] = (a[0] * (q0) + a[1] * (q1) + a[2] * (q2)) * inv;         \
-    Z[3 + r] = (a[1] * (q0) + a[3] * (q1) + a[4] * (q2)) * inv;     \
-    Z[6 + r] = (a[2] * (q0) + a[4] * (q1) + a[5] * (q2)) * inv
+    Z[r] = a[0] * (q0) + a[1] * (q1) + a[2] * (q2);                 \
+    Z[3 + r] = a[1] * (q0) + a[3] * (q1) + a[4] * (q2);             \
+    Z[6 + r] = a[2] * (q0) + a[4] * (q1) + a[5] * (q2)
     POSE_ZCOL(0, k00, k01, k02);
     POSE_ZCOL(1, k10, k11, k12);
     POSE_ZCOL(2, k20, k21, k22);
 #undef POSE_ZCOL
-    zg0 = (a[0] * gT0 + a[1] * gT1 + a[2] * gT2) * inv;
-    zg1 = (a[1] * gT0 + a[3] * gT1 + a[4] * gT2) * inv;
-    zg2 = (a[2] * gT0 + a[4] * gT1 + a[5] * gT2) * inv;
+    zg0 = a[0] * gT0 + a[1] * gT1 + a[2] * gT2;
+    zg1 = a[1] * gT0 + a[3] * gT1 + a[4] * gT2;
+    zg2 = a[2] * gT0 + a[4] * gT1 + a[5] * gT2;
     {
-        const double y00 = M[0] * RE[0] + M[1] * RE[1] + M[2] * RE[2];
-        const double y01 = M[0] * RE[3] + M[1] * RE[4] + M[2] * RE[5];
-        const double y02 = M[0] * RE[6] + M[1] * RE[7] + M[2] * RE[8];
-        const double y11 = M[3] * RE[3] + M[4] * RE[4] + M[5] * RE[5];
-        const double y12 = M[3] * RE[6] + M[4] * RE[7] + M[5] * RE[8];
-        const double y22 = M[6] * RE[6] + M[7] * RE[7] + M[8] * RE[8];
         ty = y00 + y11 + y22;
         /* Schur complement S = H_ww - K A^-1 K^T, H_ww = sum |Y|^2 I - Y Y^T - c c^T */
         S00 = ty - y00 - scc00 - (k00 * Z[0] + k01 * Z[3] + k02 * Z[6]);
@@ -677,7 +681,7 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
     double Ps[3 * OP_POSE_MAX_POINTS];  /* body positions, packed likewise */
     int idx[OP_POSE_MAX_POINTS];        /* seen emitters */
     int n, i, k, a, nseen = 0, ntry, used = -1, ijk[3] = {-1, -1, -1};
-    unsigned smask = 0;
+    unsigned smask = 0, exact = 0; /* seen emitters; the P3P triple's (on their bearings at the P3P pose) */
     double R0[9], t0[3], Rn[9];
     /* best three triples so far (score, index) */
     double s0 = -1.0, s1 = -1.0, s2 = -1.0;
@@ -761,6 +765,7 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
             ijk[0] = T->i;
             ijk[1] = T->j;
             ijk[2] = T->k;
+            exact = T->mask;
             *n_candidates = ns;
         }
     }
@@ -790,6 +795,7 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
         if (pick_candidate(tg->P, oth, no, bn, Rc, tc, ns, 0, 0, R0, t0)) {
             used = 1;
             for (k = 0; k < 3; ++k) ijk[k] = idx[g[k]];
+            exact = (1u << ijk[0]) | (1u << ijk[1]) | (1u << ijk[2]);
             *n_candidates = ns;
         }
     }
@@ -844,51 +850,70 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
         refit_setup(bs, nseen, &F);
         for (pass = 0; pass < npass; ++pass) {
             /* placed points in the R0 frame: u_i = R0^T (r_i b_i) = r_i c_i with c_i = R0^T b_i and
-             * r_i = (R0 P_i + t0) . b_i = P_i . c_i + t0 . b_i */
-            double u[3 * OP_POSE_MAX_POINTS], cu[3] = {0, 0, 0}, A[9], C[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
-            double a00 = 0, a01 = 0, a02 = 0, a11 = 0, a12 = 0, a22 = 0, Rp[9], tp[3];
+             * r_i = (R0 P_i + t0) . b_i = c_i . X_i, X_i = P_i + tau, tau = R0^T t0 (the prediction in the R0
+             * frame).  Written as u_i = X_i - e_i, e_i = X_i - (c_i . X_i) c_i the prediction's offset from the
+             * bearing line, the moments are (q_i = P_i - cb centred, so sum u q^T = sum (q - e) q^T)
+             *     C = sum u q^T = B - D,   A = sum (u - cu)(u - cu)^T = B - D - D^T + sum e e^T - n ebar ebar^T,
+             * with D = sum e q^T and cu = cb + tau - ebar: algebraically the scatter of the placed points.
+             * On the first pass, from P3P, the triple's own points lie on their bearings (e = 0 to the P3P's
+             * rounding), so only the other points are visited. */
+            double A[9], C[9], Rp[9], tp[3], tau[3], cu[3];
+            double d00 = 0, d01 = 0, d02 = 0, d10 = 0, d11 = 0, d12 = 0, d20 = 0, d21 = 0, d22 = 0;
+            double se0 = 0, se1 = 0, se2 = 0, ee00 = 0, ee01 = 0, ee02 = 0, ee11 = 0, ee12 = 0, ee22 = 0;
+            const unsigned skip = pass == 0 ? exact : 0u;
+            for (i = 0; i < 3; ++i) tau[i] = R0[i] * t0[0] + R0[3 + i] * t0[1] + R0[6 + i] * t0[2];
             for (a = 0; a < nseen; ++a) {
                 const double *b = bs + 3 * a, *P = Ps + 3 * a, *qa = q + 3 * a;
-                const double c0 = R0[0] * b[0] + R0[3] * b[1] + R0[6] * b[2];
-                const double c1 = R0[1] * b[0] + R0[4] * b[1] + R0[7] * b[2];
-                const double c2 = R0[2] * b[0] + R0[5] * b[1] + R0[8] * b[2];
-                const double rr = (P[0] * c0 + P[1] * c1 + P[2] * c2) + (t0[0] * b[0] + t0[1] * b[1] + t0[2] * b[2]);
-                const double u0 = rr * c0, u1 = rr * c1, u2 = rr * c2;
-                u[3 * a] = u0;
-                u[3 * a + 1] = u1;
-                u[3 * a + 2] = u2;
-                cu[0] += u0;
-                cu[1] += u1;
-                cu[2] += u2;
-                /* C = sum (u - cu) q^T = sum u q^T, the q being centred */
-                C[0] += u0 * qa[0];
-                C[1] += u0 * qa[1];
-                C[2] += u0 * qa[2];
-                C[3] += u1 * qa[0];
-                C[4] += u1 * qa[1];
-                C[5] += u1 * qa[2];
-                C[6] += u2 * qa[0];
-                C[7] += u2 * qa[1];
-                C[8] += u2 * qa[2];
+                double c0, c1, c2, X0, X1, X2, dd, e0, e1, e2;
+                if ((skip >> idx[a]) & 1u) continue;
+                c0 = R0[0] * b[0] + R0[3] * b[1] + R0[6] * b[2];
+                c1 = R0[1] * b[0] + R0[4] * b[1] + R0[7] * b[2];
+                c2 = R0[2] * b[0] + R0[5] * b[1] + R0[8] * b[2];
+                X0 = P[0] + tau[0];
+                X1 = P[1] + tau[1];
+                X2 = P[2] + tau[2];
+                dd = c0 * X0 + c1 * X1 + c2 * X2;
+                e0 = X0 - dd * c0;
+                e1 = X1 - dd * c1;
+                e2 = X2 - dd * c2;
+                d00 += e0 * qa[0];
+                d01 += e0 * qa[1];
+                d02 += e0 * qa[2];
+                d10 += e1 * qa[0];
+                d11 += e1 * qa[1];
+                d12 += e1 * qa[2];
+                d20 += e2 * qa[0];
+                d21 += e2 * qa[1];
+                d22 += e2 * qa[2];
+                se0 += e0;
+                se1 += e1;
+                se2 += e2;
+                ee00 += e0 * e0;
+                ee01 += e0 * e1;
+                ee02 += e0 * e2;
+                ee11 += e1 * e1;
+                ee12 += e1 * e2;
+                ee22 += e2 * e2;
             }
-            cu[0] *= inv;
-            cu[1] *= inv;
-            cu[2] *= inv;
-            for (a = 0; a < nseen; ++a) {
-                const double w0 = u[3 * a] - cu[0], w1 = u[3 * a + 1] - cu[1], w2 = u[3 * a + 2] - cu[2];
-                a00 += w0 * w0;
-                a01 += w0 * w1;
-                a02 += w0 * w2;
-                a11 += w1 * w1;
-                a12 += w1 * w2;
-                a22 += w2 * w2;
-            }
-            A[0] = a00;
-            A[1] = A[3] = a01;
-            A[2] = A[6] = a02;
-            A[4] = a11;
-            A[5] = A[7] = a12;
-            A[8] = a22;
+            /* ebar = se / n; sum e e^T - n ebar ebar^T = ee - se se^T / n */
+            C[0] = B[0] - d00;
+            C[1] = B[1] - d01;
+            C[2] = B[2] - d02;
+            C[3] = B[3] - d10;
+            C[4] = B[4] - d11;
+            C[5] = B[5] - d12;
+            C[6] = B[6] - d20;
+            C[7] = B[7] - d21;
+            C[8] = B[8] - d22;
+            A[0] = B[0] - 2.0 * d00 + (ee00 - se0 * se0 * inv);
+            A[4] = B[4] - 2.0 * d11 + (ee11 - se1 * se1 * inv);
+            A[8] = B[8] - 2.0 * d22 + (ee22 - se2 * se2 * inv);
+            A[1] = A[3] = B[1] - (d01 + d10) + (ee01 - se0 * se1 * inv);
+            A[2] = A[6] = B[2] - (d02 + d20) + (ee02 - se0 * se2 * inv);
+            A[5] = A[7] = B[5] - (d12 + d21) + (ee12 - se1 * se2 * inv);
+            cu[0] = cb[0] + tau[0] - se0 * inv;
+            cu[1] = cb[1] + tau[1] - se1 * inv;
+            cu[2] = cb[2] + tau[2] - se2 * inv;
             if (!op_olae_rotation_from_moments(A, B, C, Rp)) {
                 fail_out(n, R, t, triple, residual_rad, residuals_rad);
                 return 0;
@@ -907,7 +932,7 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
             for (k = 0; k < 9; ++k) R0[k] = Rn[k];
         }
         /* 5b. one Gauss-Newton step on the object-space error (or, if its system is singular, the refit) */
-        if (newton && !newton_step(&F, q, nseen, cb, B, R0, t0)) refit_apply(&F, Ps, nseen, R0, t0);
+        if (newton && !newton_step(&F, q, nseen, cb, R0, t0)) refit_apply(&F, Ps, nseen, R0, t0);
     }
     for (k = 0; k < 9; ++k) R[k] = R0[k];
     for (k = 0; k < 3; ++k) t[k] = t0[k];
