@@ -30,8 +30,9 @@ oriented target triples (3U, 1U) times up to 4 P3P roots, so the worst case is
 about 70 000 hypotheses, verified in vectorised NumPy in tens of ms.  A stage
 stops the search when its winner explains every emitter it predicts visible.
 Blobs beyond the triple cap still count as inliers during verification, up to
-``max_verify_blobs`` (30) of them; verification runs in chunks of 4096
-hypotheses, so memory stays bounded (about 8 MB) whatever the blob count.
+``max_verify_blobs`` (30) of them; verification projects every emitter under every
+hypothesis with one matrix product and finds each emitter's nearest blob in one pass
+per blob over ``(hypotheses, emitters)`` arrays (a few MB at the 70 000 worst case).
 
 Symmetric targets without identity codes (the plain 1U and 3U presets: 8
 identical vertex emitters on a box) are labelled only up to the body's
@@ -209,6 +210,15 @@ def _cones(target: Target, margin_deg: float):
     return cache[key]
 
 
+def _row_dots(target: Target, name: str, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """(N,) row-wise dot products of two per-emitter arrays, cached on the target."""
+    cache = target.__dict__.setdefault("_orthopose_label_cache", {})
+    key = ("rowdots", name, id(target.emitters), len(target.emitters))
+    if key not in cache:
+        cache[key] = (np.asarray(A, float) * np.asarray(B, float)).sum(axis=1)
+    return cache[key]
+
+
 def _vertex_signs(target: Target):
     """(N, 3) signs of the emitters' coordinates when every emitter is a vertex of the body box (cached),
     else None."""
@@ -241,14 +251,15 @@ def expected_visible(target: Target, R: np.ndarray, t: np.ndarray, camera: Camer
         Xc = np.einsum("...ij,nj->...ni", R, P) + t[..., None, :]
         vis = Xc[..., 2] > 1e-9
     else:
-        vis = (np.einsum("...j,nj->...n", R[..., 2, :], P) + t[..., 2:3]) > 1e-9
-    C = -np.einsum("...ji,...j->...i", R, t)  # camera centre in the body frame
-    to_cam = C[..., None, :] - P  # (..., N, 3)
+        vis = (R[..., 2, :] @ P.T + t[..., 2:3]) > 1e-9
+    C = -(np.swapaxes(R, -1, -2) @ t[..., None])[..., 0]  # camera centre in the body frame
     nrm, cosh = _cones(target, cone_margin_deg)
     vis2 = None
     if nrm is not None:
-        dist = np.sqrt(np.einsum("...k,...k->...", to_cam, to_cam))
-        cosang = np.einsum("...nk,nk->...n", to_cam, nrm) / np.maximum(dist, 1e-12)
+        # (C - P_n) . nrm_n and |C - P_n| without the (..., N, 3) differences
+        dot = C @ nrm.T - _row_dots(target, "pn", P, nrm)
+        d2 = (C * C).sum(axis=-1)[..., None] - 2.0 * (C @ P.T) + _row_dots(target, "pp", P, P)
+        cosang = dot / np.sqrt(np.maximum(d2, 1e-24))
         if also_margin_deg is not None:
             vis2 = vis & (cosang >= _cones(target, also_margin_deg)[1])
         vis &= (cosang >= cosh)
@@ -260,12 +271,15 @@ def expected_visible(target: Target, R: np.ndarray, t: np.ndarray, camera: Camer
         # box's corner (towards the inside of all three faces meeting there), i.e. the camera is not
         # beyond any of those faces.  Same answer as the segment test below, a fraction of its cost.
         h = np.asarray(target.box, float) / 2
-        hid = ~np.any(C[..., None, :] * vsign > h, axis=-1)
-        vis &= ~hid
+        beyond = (C[..., 0:1] * vsign[:, 0]) > h[0]
+        beyond |= (C[..., 1:2] * vsign[:, 1]) > h[1]
+        beyond |= (C[..., 2:3] * vsign[:, 2]) > h[2]
+        vis &= beyond
         if vis2 is not None:
-            vis2 &= ~hid
+            vis2 &= beyond
     elif target.box is not None and np.all(target.box > 0):
         h = np.asarray(target.box) / 2
+        to_cam = C[..., None, :] - P  # (..., N, 3)
         d = to_cam / np.maximum(np.linalg.norm(to_cam, axis=-1), 1e-12)[..., None]
         # segment from the emitter (nudged 1 mm towards the camera) to the camera: does it cross the box?
         start = P + d * 1e-3
@@ -577,28 +591,34 @@ def _search_stage(target, camera, P, xy_all, bearings, comp, m, skip_below, gate
     Rh = np.concatenate(Rs)
     th = np.concatenate(ts)
     H = len(Rh)
-    Xc = np.einsum("hij,nj->hni", Rh, P) + th[:, None, :]
-    front = Xc[..., 2] > 1e-9
+    # every emitter under every hypothesis: one matrix product, (H, 3, N)
+    Xc = (Rh.reshape(H * 3, 3) @ P.T).reshape(H, 3, N)
+    Xc += th[:, :, None]
+    front = Xc[:, 2] > 1e-9
     with np.errstate(divide="ignore", invalid="ignore"):
-        proj = Xc[..., :2] / Xc[..., 2:3]
-    proj = np.where(front[..., None], proj, 1e6)
-    # nearest compatible blob of every emitter under every hypothesis, in chunks (bounded memory)
-    j = np.empty((H, N), dtype=int)
-    dmin = np.empty((H, N))
-    bad = ~comp.T[None]  # (1, N, nb)
-    bx, by = xy_all[:, 0], xy_all[:, 1]
-    for c0 in range(0, H, 4096):
-        px = proj[c0:c0 + 4096, :, 0, None]
-        py = proj[c0:c0 + 4096, :, 1, None]
-        dx = px - bx  # (h, N, nb): x and y apart, no (h, N, nb, 2) temporary and no reduce over a 2-axis
-        dy = py - by
-        d2 = dx * dx
-        d2 += dy * dy
-        if bad.any():
-            d2[np.broadcast_to(bad, d2.shape)] = np.inf
-        jj = np.argmin(d2, axis=2)
-        j[c0:c0 + 4096] = jj
-        dmin[c0:c0 + 4096] = d2.min(axis=2)
+        iz = 1.0 / Xc[:, 2]
+        px = np.where(front, Xc[:, 0] * iz, 1e6)
+        py = np.where(front, Xc[:, 1] * iz, 1e6)
+    # nearest compatible blob of every emitter under every hypothesis: one pass per blob over (H, N)
+    # arrays (a reduction over a short last axis costs far more than these few whole-array operations)
+    j = np.zeros((H, N), dtype=int)
+    dmin = np.full((H, N), np.inf)
+    compT = comp.T  # (N, nb)
+    every = bool(compT.all())
+    d2 = np.empty((H, N))
+    tmp = np.empty((H, N))
+    better = np.empty((H, N), bool)
+    for bi in range(len(xy_all)):
+        np.subtract(px, xy_all[bi, 0], out=d2)
+        d2 *= d2
+        np.subtract(py, xy_all[bi, 1], out=tmp)
+        tmp *= tmp
+        d2 += tmp
+        if not every:
+            d2[:, ~compT[:, bi]] = np.inf
+        np.less(d2, dmin, out=better)
+        j[better] = bi
+        np.minimum(dmin, d2, out=dmin)
     vis, vis_narrow = expected_visible(target, Rh, th, None, frame_index, cfg.cone_margin_deg,
                                        also_margin_deg=-cfg.cone_margin_deg)
     # an emitter the hypothesis says is hidden (cone, body) cannot explain a blob
