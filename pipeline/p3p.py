@@ -272,7 +272,8 @@ def _tau_frame(f):
     f1, f2, f3 = f[:, 0], f[:, 1], f[:, 2]
     c12 = _dot(f1, f2)
     w = np.cross(f1, f2)
-    inv_s = 1.0 / np.sqrt(_dot(w, w))  # 1 / sin(beta)
+    ww = _dot(w, w)
+    inv_s = np.sqrt(ww) * (1.0 / ww)  # 1 / sin(beta) = |w| / |w|^2 (as the C core: sqrt and division side by side)
     # tz = w / |w|, ty = tz x f1: the scaling by 1 / |w| comes last, as in the C core
     return {
         "x": _dot(f1, f3), "y": _dot(np.cross(w, f1), f3) * inv_s, "z": _dot(w, f3) * inv_s,

@@ -75,6 +75,8 @@
 #ifndef OP_GN_TOL
 #define OP_GN_TOL 1e-13
 #endif
+/* OP_GN_TOL must not exceed OP_ACCEPT_TOL: op_polish_depths accepts a candidate that passed the
+ * OP_GN_TOL test on its depths alone */
 
 /* camera-side quantities of one problem */
 typedef struct {
@@ -102,14 +104,16 @@ static double op_dist2(const double *u, const double *v)
 static inline int op_tau_unit(const double f[9], op_tau *T)
 {
     const double *f1 = f, *f2 = f + 3, *f3 = f + 6;
-    double w[3], v[3], det, inv_s;
+    double w[3], v[3], det, inv_s, ww;
     op_cross(f1, f2, w);
     det = op_dot(w, f3);
     if (!(fabs(det) > OP_DET_TOL)) return 0;
     /* tz = w / |w|, ty = tz x f1: y = ((w x f1) . f3) / |w|, z = det / |w|;
-     * the dot products run while the square root and the division do */
+     * the dot products run while the square root and the division do;
+     * 1 / |w| = |w| / |w|^2: the square root and the division side by side, not in a row */
     op_cross(w, f1, v);
-    inv_s = 1.0 / sqrt(op_dot(w, w));
+    ww = op_dot(w, w);
+    inv_s = sqrt(ww) * (1.0 / ww);
     T->x = op_dot(f1, f3);
     T->y = op_dot(v, f3) * inv_s;
     T->z = det * inv_s;
@@ -305,7 +309,17 @@ static inline int op_polish_depths(const op_tau *T, const double D[3], int k, do
         double h12 = 0.5 * ((l1 - l2) * (l1 - l2) + l1 * l2 * g12 - D[0]);
         double h23 = 0.5 * ((l2 - l3) * (l2 - l3) + l2 * l3 * g23 - D[1]);
         double h13 = 0.5 * ((l1 - l3) * (l1 - l3) + l1 * l3 * g13 - D[2]);
-        if (!(fabs(h12) <= s12 && fabs(h23) <= s23 && fabs(h13) <= s13)) {
+        if (fabs(h12) <= s12 && fabs(h23) <= s23 && fabs(h13) <= s13) {
+            /* converged (OP_GN_TOL <= OP_ACCEPT_TOL: the residual part of the acceptance test holds) */
+            if (l1 > 0.0 && l2 > 0.0 && l3 > 0.0) {
+                l[n][0] = l1;
+                l[n][1] = l2;
+                l[n][2] = l3;
+                n++;
+            }
+            continue;
+        }
+        {
             /* not converged: one Gauss-Newton step, half Jacobian
              * [[ja, jb, 0], [0, jc, jd], [je, 0, jf]] solved by its adjugate */
             const double c12 = 1.0 - 0.5 * g12, c23 = 1.0 - 0.5 * g23, c13 = 1.0 - 0.5 * g13;

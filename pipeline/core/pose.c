@@ -61,6 +61,7 @@ int op_pose_target_init(op_pose_target *tg, const double *P, int n, const int *i
         unsigned char fill[OP_POSE_MAX_POINTS];
         for (k = 0; k < n; ++k) fill[k] = tg->vstart[k];
         for (i = 0; i < m; ++i) tg->vtri[fill[tg->tr[i].j]++] = (unsigned char)i;
+        for (i = 0; i < m; ++i) tg->vmask[i] = tg->tmask[tg->vtri[i]];
     }
     tg->n = n;
     tg->ntriples = m;
@@ -722,10 +723,12 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
         const int j = idx[a], qend = tg->vstart[j + 1];
         int q;
         for (q = tg->vstart[j]; q < qend; ++q) {
-            const int m = tg->vtri[q];
-            const unsigned char *tj = tg->tijk + 3 * m;
+            const unsigned char *tj;
             double sc;
-            if ((tg->tmask[m] & smask) != tg->tmask[m]) continue;
+            int m;
+            if (tg->vmask[q] & ~smask) continue;
+            m = tg->vtri[q];
+            tj = tg->tijk + 3 * m;
             sc = tri_score(bn + 3 * tj[0], bn + 3 * tj[1], bn + 3 * tj[2]);
             if (!POSE_BEFORE(sc, m, s2, o[2])) continue;
             if (POSE_BEFORE(sc, m, s1, o[1])) {

@@ -81,6 +81,7 @@ typedef struct {
     /* the triples with the right angle at emitter j, in target order: vtri[vstart[j] .. vstart[j + 1]) */
     unsigned char vstart[OP_POSE_MAX_POINTS + 1];
     unsigned char vtri[OP_POSE_MAX_TRIPLES];
+    unsigned vmask[OP_POSE_MAX_TRIPLES];  /* tmask[vtri[q]]: the per-vertex scan reads one array */
     op_pose_triple tr[OP_POSE_MAX_TRIPLES];
 } op_pose_target;
 
