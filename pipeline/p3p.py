@@ -409,8 +409,11 @@ def _coeffs_orthogonal(fr, u):
     return a4, a3, a2, a1, a0
 
 
-def _depths(fr, roots, real, p1, p2, d12):
-    """Depths ``lambda (N,4,3)`` of the candidates from cos(theta), and which are usable."""
+def _depths(fr, roots, real, p1, p2, d12, canonical=False):
+    """Depths ``lambda (N,4,3)`` of the candidates from cos(theta), and which are usable.
+
+    ``canonical`` (the tailored solvers, d12 = p1 = 1, p2 = u): the third depth scaled by h^2,
+    as the C core's op_depths (it would overflow at the general solver's sizes)."""
     x, y, b, inv_s = (fr[k][:, None] for k in ("x", "y", "b", "inv_s"))
     p1, p2, d12 = p1[:, None], p2[:, None], d12[:, None]
     ok = real & (np.abs(roots) <= 1.0 + COS_TOL)
@@ -420,19 +423,28 @@ def _depths(fr, roots, real, p1, p2, d12):
     h2 = num * num + den * den
     ok &= h2 > 0.0
     h2 = np.where(ok, h2, 1.0)
-    # sin(alpha) = sa / h, cos(alpha) = ca / h, h = |(num, den)|; the third depth
-    # needs only 1 / h^2 (in C the square root runs beside the division)
+    # sin(alpha) = sa / h, cos(alpha) = ca / h, h = |(num, den)|; q0 = k / h^2 = |C P1| / h (sine rule);
+    # P3 - C in the target frame is (p1 - q0 ca, p2 - q0 sa ct, +-q0 sa sin(theta)): scaled by h^2 it
+    # needs no division, so in C both square roots run beside the division
     ih2 = 1.0 / h2
     h = np.sqrt(h2)
     sa = np.abs(den)
     ca = np.where(den < 0.0, -num, num)
-    q0 = d12 * (sa * b + ca) * ih2  # |C P1| / h, sine rule
-    e1 = p1 - q0 * ca  # P3 - C in the target frame: (e1, e2, +-e3)
-    ls = q0 * sa
-    e2 = p2 - ls * ct
-    l1 = q0 * h
+    k = d12 * (sa * b + ca)
     l2 = d12 * sa * inv_s * ih2 * h  # |C P2|
-    l3 = np.sqrt(e1 * e1 + e2 * e2 + ls * ls * (1.0 - ct * ct))
+    if canonical:
+        e1 = p1 * h2 - k * ca
+        ls = k * sa
+        e2 = p2 * h2 - ls * ct
+        l1 = k * ih2 * h
+        l3 = np.sqrt(e1 * e1 + e2 * e2 + ls * ls * (1.0 - ct * ct)) * ih2
+    else:
+        q0 = k * ih2
+        e1 = p1 - q0 * ca
+        ls = q0 * sa
+        e2 = p2 - ls * ct
+        l1 = q0 * h
+        l3 = np.sqrt(e1 * e1 + e2 * e2 + ls * ls * (1.0 - ct * ct))
     return np.stack([l1, l2, l3], axis=-1), ok
 
 
@@ -566,7 +578,7 @@ def _orthogonal_numpy(f, a, b):
     coeffs = _coeffs_orthogonal(fr, u)
     roots, real = _quartic_roots(*coeffs)
     one = np.ones(N)
-    lam, okc = _depths(fr, roots, real, one, u, one)
+    lam, okc = _depths(fr, roots, real, one, u, one, canonical=True)
     d2 = np.stack([one, u * u, 1.0 + u * u], axis=1)
     lam, okc = _polish_depths(lam, okc & ok[:, None], fr, d2)
     X = _camera_frame(fs, lam)  # units of a

@@ -265,29 +265,38 @@ static int op_quartic_real_roots(double A, double B, double C, double D, double 
 }
 
 /* Step 4: depths of the candidate with cos(theta) = ct for target-frame
- * geometry P2 = (d12, 0, 0), P3 = (p1, p2, 0).  0 if unusable. */
-static inline int op_depths(const op_tau *T, double root, double p1, double p2, double d12, double l[3])
+ * geometry P2 = (d12, 0, 0), P3 = (p1, p2, 0).  0 if unusable.  `canonical`
+ * (the tailored solvers: d12 = p1 = 1, p2 = u in (1e-6, 1e6)) takes the form
+ * whose square roots and division run side by side; it squares h^2 ~ size^2,
+ * which would overflow for the general solver's sizes up to 1e64. */
+static inline int op_depths(const op_tau *T, double root, double p1, double p2, double d12, int canonical,
+                            double l[3])
 {
-    double ct, num, den, h2, ih2, h, sa, ca, q0, e1, e2, ls;
+    double ct, num, den, h2, ih2, h, sa, ca;
     if (!(fabs(root) <= 1.0 + OP_COS_TOL)) return 0;
     ct = root > 1.0 ? 1.0 : (root < -1.0 ? -1.0 : root);
     num = T->x * p1 + (ct * p2 - d12 * T->b) * T->y; /* cot(alpha) = num / den */
     den = T->x * ct * p2 + (d12 - p1) * T->y;
     h2 = num * num + den * den;
     if (!(h2 > 0.0)) return 0;
-    /* sin(alpha) = sa / h, cos(alpha) = ca / h, h = |(num, den)|: the third
-     * depth needs only 1 / h^2, so the square root runs beside the division */
+    /* sin(alpha) = sa / h, cos(alpha) = ca / h, h = |(num, den)|; q0 = k / h^2 = l1 / h with
+     * k = d12 (sa b + ca); P3 - C in the target frame is (e1, e2, +-e3) = (p1 - q0 ca,
+     * p2 - q0 sa ct, q0 sa sin(theta)) (needs sin(theta)^2 only) */
     ih2 = 1.0 / h2;
     h = sqrt(h2);
     sa = fabs(den);
     ca = den < 0.0 ? -num : num;
-    q0 = d12 * (sa * T->b + ca) * ih2; /* l1 / h */
-    e1 = p1 - q0 * ca;
-    ls = q0 * sa;
-    e2 = p2 - ls * ct;
-    l[0] = q0 * h;
     l[1] = d12 * sa * T->inv_s * ih2 * h;
-    l[2] = sqrt(e1 * e1 + e2 * e2 + ls * ls * (1.0 - ct * ct));
+    if (canonical) {
+        /* h^2 l3 = |(p1 h^2 - k ca, p2 h^2 - k sa ct, k sa sin)|: no division before the square root */
+        const double k = d12 * (sa * T->b + ca), E1 = p1 * h2 - k * ca, Ls = k * sa, E2 = p2 * h2 - Ls * ct;
+        l[0] = k * ih2 * h;
+        l[2] = sqrt(E1 * E1 + E2 * E2 + Ls * Ls * (1.0 - ct * ct)) * ih2;
+    } else {
+        const double q0 = d12 * (sa * T->b + ca) * ih2, e1 = p1 - q0 * ca, ls = q0 * sa, e2 = p2 - ls * ct;
+        l[0] = q0 * h;
+        l[2] = sqrt(e1 * e1 + e2 * e2 + ls * ls * (1.0 - ct * ct));
+    }
     return 1;
 }
 
@@ -355,7 +364,7 @@ static inline int op_candidates(const op_tau *T, const double c[4], double p1, d
     const int nr = op_quartic_real_roots(c[0], c[1], c[2], c[3], roots);
     int i, k = 0;
     for (i = 0; i < nr; i++)
-        if (op_depths(T, roots[i], p1, p2, d12, l[k])) k++;
+        if (op_depths(T, roots[i], p1, p2, d12, 0, l[k])) k++;
     return op_polish_depths(T, D, k, l);
 }
 
@@ -370,7 +379,7 @@ static int op_candidates_canonical(const op_tau *T, const double c[4], double u,
     const int nr = op_quartic_real_roots(c[0], c[1], c[2], c[3], roots);
     int i, k = 0;
     for (i = 0; i < nr; i++)
-        if (op_depths(T, roots[i], 1.0, u, 1.0, l[k])) k++;
+        if (op_depths(T, roots[i], 1.0, u, 1.0, 1, l[k])) k++;
     return op_polish_depths(T, D, k, l);
 }
 
