@@ -42,6 +42,7 @@ Pixels follow OpenCV: the centre of the top-left pixel is (0, 0).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -484,10 +485,11 @@ def _detect_window(gray, rgb, box, st: FrameStats, cfg: DetectConfig, W: int, H:
     sw = cfg.centroid_sigma
     R = int(np.ceil(3 * sw))
     inv2 = 1.0 / (2 * sw * sw)
-    fitted: dict = {}
-    for yy, xx in keep:
+    by_index: dict = {}
+    todo = []  # (index in keep, y, x, area) of the spots measured here, all at once below
+    for i, (yy, xx) in enumerate(keep):
         k = lab[yy, xx]
-        cx, cy, cw, ch, area = (int(v) for v in cst[k])
+        area = int(cst[k, 4])
         # a spot too close to an interior window edge: measure it again in a window centred on it
         near = ((xx < R + 1 and x0 > 0) or (yy < R + 1 and y0 > 0) or
                 (xx >= w - R - 1 and x1 < W) or (yy >= h - R - 1 and y1 < H))
@@ -499,70 +501,103 @@ def _detect_window(gray, rgb, box, st: FrameStats, cfg: DetectConfig, W: int, H:
                 d = [np.hypot(r[0] - (x0 + xx), r[1] - (y0 + yy)) for r in sub]
                 j = int(np.argmin(d))
                 if d[j] <= cfg.min_separation + 1.0:
-                    out.append(list(sub[j]))
+                    by_index[i] = list(sub[j])
             continue
         if area < cfg.min_area or area > cfg.max_area:
             continue
-        ax0, ay0 = max(xx - R, 0), max(yy - R, 0)
-        ax1, ay1 = min(xx + R + 1, w), min(yy + R + 1, h)
-        wgt = resid[ay0:ay1, ax0:ax1].astype(np.float64)
-        np.maximum(wgt, 0.0, out=wgt)
-        flux = float(wgt.sum())
-        if flux <= 0:
-            continue
-        xs = np.arange(ax0, ax1, dtype=np.float64)
-        ys = np.arange(ay0, ay1, dtype=np.float64)
-        # Gaussian-windowed centroid (iterated): unbiased for a symmetric spot, and blind to
-        # whatever lies a few pixels away (body edges and corners, a neighbouring spot)
-        mx, my = float(xx), float(yy)
-        if (yy, xx) in fitted:
-            mx, my = (float(v) for v in fitted[(yy, xx)])
-        for _ in range(cfg.centroid_iterations if (yy, xx) not in fitted else 1):
-            gx = np.exp(-((xs - mx) ** 2) * inv2)
-            gy = np.exp(-((ys - my) ** 2) * inv2)
-            ww = wgt * gy[:, None] * gx[None, :]
-            s = ww.sum()
-            if s <= 0:
-                break
-            nmx = float(ww.sum(axis=0) @ xs) / s
-            nmy = float(ww.sum(axis=1) @ ys) / s
-            # the windowed centroid of a Gaussian spot of width psf_sigma moves only a fraction
-            # sw^2 / (sw^2 + psf^2) of the way per step: over-relax so it converges in a few
-            f = 1.0 + 0.8 * cfg.psf_sigma ** 2 / sw ** 2
-            nmx, nmy = mx + f * (nmx - mx), my + f * (nmy - my)
-            done = abs(nmx - mx) < 1e-4 and abs(nmy - my) < 1e-4
-            if (yy, xx) in fitted:
-                break  # keep the joint fit; the pass above only measured shape
-            mx, my = min(max(nmx, ax0), ax1 - 1), min(max(nmy, ay0), ay1 - 1)
-            if done:
-                break
-        px, py = ww.sum(axis=0), ww.sum(axis=1)
-        dx, dy = xs - mx, ys - my
-        sxx = float(px @ (dx * dx)) / s
-        syy = float(py @ (dy * dy)) / s
-        sxy = float(dy @ ww @ dx) / s
-        tr, det = sxx + syy, sxx * syy - sxy * sxy
-        disc = max(tr * tr / 4 - det, 0.0) ** 0.5
-        l1, l2 = tr / 2 + disc, max(tr / 2 - disc, 1e-12)
-        elong = (l1 / l2) ** 0.5
-        if area >= 6 and elong > cfg.max_elongation:
-            continue
-        peak_raw = float(wf[yy, xx])
-        colour = None
-        if rgb is not None:
-            # colour: the spot's pixels (core weights) less the background the detector subtracted, taken
-            # as grey (black sky, grey body); identity codes only need a coarse colour
-            cwin = rgb[y0 + ay0:y0 + ay1, x0 + ax0:x0 + ax1, :3].astype(np.float32)
-            gb = bgimg[ay0:ay1, ax0:ax1][..., None]
-            c = np.maximum(((cwin - gb) * (ww / max(ww.max(), 1e-12))[..., None]).sum(axis=(0, 1)), 0.0)
-            c = c.astype(np.float64)
-            colour = c / c.max() if c.max() > 0 else np.ones(3)
-        out.append([x0 + mx, y0 + my, flux, float(resid[yy, xx]), area, elong, peak_raw >= st.full_scale, colour,
-                    "pending"])
+        todo.append((i, yy, xx, area))
+    if todo:
+        for i, row in zip((t[0] for t in todo), _measure_spots(resid, wf, rgb, bgimg, todo, x0, y0, x1, y1, R,
+                                                               inv2, st, cfg)):
+            if row is not None:
+                by_index[i] = row
+    out = [by_index[i] for i in sorted(by_index)]
     out = [list(r) for r in out]
     if cfg.fit_radius > 0 and out:
         _refine(wf, out, x0, y0, cfg)  # skips rows a re-centred window has refined already
     return [tuple(r) for r in out]
+
+
+def _measure_spots(resid, wf, rgb, bgimg, todo, x0, y0, x1, y1, R, inv2, st, cfg):
+    """Windowed centroid, flux, shape and colour of many spots of one window at once (rows as
+    :func:`_detect_window` makes them, None for a spot the shape gate rejects).
+
+    The Gaussian-windowed centroid (iterated ``centroid_iterations`` times, over-relaxed, each spot frozen
+    once it has converged) is unbiased for a symmetric spot and blind to whatever lies a few pixels away
+    (body edges and corners, a neighbouring spot); every spot's ``(2R+1)^2`` window is cut from the
+    residual padded with zeros, which weighs exactly like the window clipped to the frame."""
+    h, w = resid.shape
+    n = len(todo)
+    Y0 = np.array([t[1] for t in todo])
+    X0 = np.array([t[2] for t in todo])
+    area = np.array([t[3] for t in todo])
+    off = np.arange(-R, R + 1)
+    yy_ = Y0[:, None] + off
+    xx_ = X0[:, None] + off
+    iy = np.clip(yy_, 0, h - 1)[:, :, None]
+    ix = np.clip(xx_, 0, w - 1)[:, None, :]
+    inside = ((yy_ >= 0) & (yy_ < h))[:, :, None] & ((xx_ >= 0) & (xx_ < w))[:, None, :]
+    wgt = np.maximum(resid[iy, ix], 0.0).astype(np.float64)  # (n, 2R+1, 2R+1): [spot, y, x]
+    wgt *= inside  # pixels off the window weigh nothing (as if the window were clipped)
+    flux = wgt.sum(axis=(1, 2))
+    xs = (X0[:, None] + off).astype(np.float64)
+    ys = (Y0[:, None] + off).astype(np.float64)
+    lox, hix = np.maximum(X0 - R, 0).astype(float), (np.minimum(X0 + R + 1, w) - 1).astype(float)
+    loy, hiy = np.maximum(Y0 - R, 0).astype(float), (np.minimum(Y0 + R + 1, h) - 1).astype(float)
+    mx, my = X0.astype(np.float64), Y0.astype(np.float64)
+    f = 1.0 + 0.8 * cfg.psf_sigma ** 2 / cfg.centroid_sigma ** 2
+    active = flux > 0
+    ww = np.zeros_like(wgt)
+    ssum = np.ones(n)
+    for _ in range(max(int(cfg.centroid_iterations), 1)):
+        if not active.any():
+            break
+        gx = np.exp(-((xs - mx[:, None]) ** 2) * inv2)
+        gy = np.exp(-((ys - my[:, None]) ** 2) * inv2)
+        wi = wgt * gy[:, :, None] * gx[:, None, :]
+        si = wi.sum(axis=(1, 2))
+        ok = active & (si > 0)
+        ww[ok] = wi[ok]
+        ssum[ok] = si[ok]
+        sd = np.where(ok, si, 1.0)
+        nmx = (wi.sum(axis=1) * xs).sum(axis=1) / sd
+        nmy = (wi.sum(axis=2) * ys).sum(axis=1) / sd
+        # the windowed centroid of a Gaussian spot of width psf_sigma moves only a fraction
+        # sw^2 / (sw^2 + psf^2) of the way per step: over-relax so it converges in a few
+        nmx, nmy = mx + f * (nmx - mx), my + f * (nmy - my)
+        done = (np.abs(nmx - mx) < 1e-4) & (np.abs(nmy - my) < 1e-4)
+        mx = np.where(ok, np.minimum(np.maximum(nmx, lox), hix), mx)
+        my = np.where(ok, np.minimum(np.maximum(nmy, loy), hiy), my)
+        active = ok & ~done
+    px, py = ww.sum(axis=1), ww.sum(axis=2)  # (n, 2R+1) per x, per y
+    dx, dy = xs - mx[:, None], ys - my[:, None]
+    sxx = (px * dx * dx).sum(axis=1) / ssum
+    syy = (py * dy * dy).sum(axis=1) / ssum
+    sxy = np.einsum("ny,nyx,nx->n", dy, ww, dx) / ssum
+    tr, det = sxx + syy, sxx * syy - sxy * sxy
+    disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0.0))
+    l1, l2 = tr / 2 + disc, np.maximum(tr / 2 - disc, 1e-12)
+    elong = np.sqrt(l1 / l2)
+    keep = (flux > 0) & ~((area >= 6) & (elong > cfg.max_elongation))
+    cols = None
+    if rgb is not None and keep.any():
+        # colour: the spot's pixels (core weights) less the background the detector subtracted, taken
+        # as grey (black sky, grey body); identity codes only need a coarse colour
+        cp = rgb[y0 + iy, x0 + ix, :3].astype(np.float32) - bgimg[iy, ix][..., None]
+        wn = ww / np.maximum(ww.max(axis=(1, 2)), 1e-12)[:, None, None]
+        c = np.maximum((cp * wn[..., None]).sum(axis=(1, 2)), 0.0).astype(np.float64)
+        cm = c.max(axis=1, keepdims=True)
+        cols = np.where(cm > 0, c / np.where(cm > 0, cm, 1.0), 1.0)
+    out = []
+    for q in range(n):
+        if not keep[q]:
+            out.append(None)
+            continue
+        yy, xx = int(Y0[q]), int(X0[q])
+        out.append([x0 + float(mx[q]), y0 + float(my[q]), float(flux[q]), float(resid[yy, xx]), int(area[q]),
+                    float(elong[q]), float(wf[yy, xx]) >= st.full_scale, None if cols is None else cols[q],
+                    "pending"])
+    return out
 
 
 def _refine(wf, rows, x0, y0, cfg):
@@ -617,17 +652,28 @@ def _refine(wf, rows, x0, y0, cfg):
 _DIAG7 = np.arange(7)
 
 
-def _batch_fit(gray, rows, cfg, W, H, iters: int = 5):
+_STENCILS: dict = {}
+
+
+def _stencil(radius: float):
+    """Integer offsets (ox, oy) of the pixels within ``radius`` of a pixel centre (cached)."""
+    key = float(radius)
+    if key not in _STENCILS:
+        R = int(np.floor(radius))
+        oy, ox = np.mgrid[-R:R + 1, -R:R + 1]
+        disk = (ox * ox + oy * oy) <= radius ** 2 + 0.5
+        _STENCILS[key] = (R, ox[disk].astype(float), oy[disk].astype(float), ox[disk], oy[disk])
+    return _STENCILS[key]
+
+
+def _batch_fit(gray, rows, cfg, W, H, iters: int = 3):
     """Gaussian + background-plane fit of every lone spot at once (batched Gauss-Newton over a disk of
     radius ``fit_radius`` around each spot): the same model as :func:`_fit_gaussians`, a fraction of its
     per-spot cost."""
     idx = [n for n, r in enumerate(rows) if r[8] == "single"]
     if not idx:
         return
-    R = int(np.floor(cfg.fit_radius))
-    oy, ox = np.mgrid[-R:R + 1, -R:R + 1]
-    disk = (ox * ox + oy * oy) <= cfg.fit_radius ** 2 + 0.5
-    ox, oy = ox[disk].astype(float), oy[disk].astype(float)
+    R, ox, oy, oxi, oyi = _stencil(cfg.fit_radius)
     cx = np.array([int(round(rows[n][0])) for n in idx])
     cy = np.array([int(round(rows[n][1])) for n in idx])
     inside = (cx - R >= 0) & (cy - R >= 0) & (cx + R < W) & (cy + R < H)
@@ -635,8 +681,7 @@ def _batch_fit(gray, rows, cfg, W, H, iters: int = 5):
     if not idx:
         return
     cx, cy = cx[inside], cy[inside]
-    z = np.stack([np.asarray(gray[y - R:y + R + 1, x - R:x + R + 1], dtype=np.float64)[disk]
-                  for x, y in zip(cx, cy)])  # (k, P)
+    z = np.asarray(gray[cy[:, None] + oyi[None], cx[:, None] + oxi[None]], dtype=np.float64)  # (k, P)
     k = len(idx)
     u = np.array([rows[n][0] for n in idx]) - cx  # offsets from the stencil centre
     v = np.array([rows[n][1] for n in idx]) - cy
@@ -663,29 +708,29 @@ def _batch_fit(gray, rows, cfg, W, H, iters: int = 5):
         J[:, :, 3] = Ag * r2 / (s2 * s[:, None])
         Jt = J.transpose(0, 2, 1)
         JtJ = Jt @ J
-        JtJ[:, _DIAG7, _DIAG7] *= 1.0 + 1e-9
+        JtJ.reshape(k, 49)[:, ::8] *= 1.0 + 1e-9  # the diagonals (a view)
         Jtr = Jt @ res[..., None]
         try:
             step = np.linalg.solve(JtJ, Jtr)[..., 0]
         except np.linalg.LinAlgError:
             return
-        step = np.where(np.isfinite(step), step, 0.0)
+        step[~np.isfinite(step)] = 0.0
         A = np.maximum(A + step[:, 0], 1e-6)
-        du = np.clip(step[:, 1], -1, 1)
-        dv = np.clip(step[:, 2], -1, 1)
+        du = np.minimum(np.maximum(step[:, 1], -1.0), 1.0)
+        dv = np.minimum(np.maximum(step[:, 2], -1.0), 1.0)
         u += du
         v += dv
-        s = np.clip(s + step[:, 3], 0.4, 4.0)
+        s = np.minimum(np.maximum(s + step[:, 3], 0.4), 4.0)
         b0 += step[:, 4]
         bx += step[:, 5]
         by += step[:, 6]
-        if np.max(np.abs(du)) < 2e-3 and np.max(np.abs(dv)) < 2e-3:
+        if max(float(np.abs(du).max()), float(np.abs(dv).max())) < 2e-3:
             break
     rel = np.sqrt(np.mean(res * res, axis=1)) / A  # residual RMS of the last iterate, fraction of the amplitude
     imax = np.argmax(res, axis=1)  # where a second spot would be (fields 11-15 of the row, see _split_merged)
     peak2 = np.zeros(k, bool)
-    bad = np.flatnonzero(rel > cfg.split_rms)
-    if bad.size:
+    bad = np.flatnonzero(rel > cfg.split_rms) if cfg.split_max_extra > 0 and cfg.split_rms > 0 else []
+    if len(bad):
         peak2[bad] = _peaked_batch(gray, W, H, (cx + ox[imax])[bad], (cy + oy[imax])[bad], (cx + u)[bad],
                                    (cy + v)[bad], A[bad], s[bad])
     for q, n in enumerate(idx):
@@ -871,12 +916,12 @@ def _split_merged(gray, rgb, rows, st: FrameStats, cfg: DetectConfig, W: int, H:
     Ri = int(np.ceil(Rs))
     reach = Rs + 3.0 * float(cfg.psf_sigma)
     for n in sus:
-        c = np.array(rows[n][:2], float)
-        if not np.all(np.isfinite(c)):
-            continue
         r = rows[n]
         if len(r) > 15 and not r[15]:
             continue  # a lone spot whose misfit is no second spot (the body's corner or edge next to it)
+        if not (math.isfinite(r[0]) and math.isfinite(r[1])):
+            continue
+        c = np.array(r[:2], float)
         allp = np.array([r[:2] for r in rows], float)
         dist = np.hypot(allp[:, 0] - c[0], allp[:, 1] - c[1])
         mem = [n] + [q for q in np.flatnonzero(dist <= reach).tolist() if q != n]
@@ -1047,7 +1092,14 @@ def _to_blobs(rows, colour: bool) -> Blobs:
 
 def _dedupe(blobs: Blobs, tol: float = 0.75) -> Blobs:
     """Drop repeats (a spot found from two overlapping windows); keeps the brighter."""
-    d = np.linalg.norm(blobs.uv[:, None] - blobs.uv[None], axis=-1)
+    uv = blobs.uv
+    dx = uv[:, 0, None] - uv[None, :, 0]
+    dy = uv[:, 1, None] - uv[None, :, 1]
+    d = dx * dx + dy * dy
+    close = d < tol * tol
+    if int(close.sum()) == len(blobs):  # only the diagonal: no repeats (the usual case)
+        return blobs
+    d = np.sqrt(d)
     keep = np.ones(len(blobs), bool)
     for i in range(len(blobs)):
         if keep[i]:
