@@ -1152,22 +1152,23 @@ def run_pose(cfg: Config, prog: Progress) -> dict:
         Rt, tt = fr["R"][keep], fr["t"][keep]
         row = {"visible": nvis, "frames": int(keep.sum())}
         if keep.any():
-            for gn in (False, True):
-                label = "estimate_pose" + (" + GN" if gn else "")
+            # flags of op_estimate_pose (pose.h): 1 Gauss-Newton, 4 no object-space Newton step
+            for label, kw, flag in (("estimate_pose", {}, 0), ("estimate_pose + GN", {"gauss_newton": True}, 1),
+                                    ("estimate_pose, newton_step=False", {"newton_step": False}, 4)):
                 t0 = time.perf_counter_ns()
-                res = estimate_pose(b, target, visible=vis, gauss_newton=gn)
+                res = estimate_pose(b, target, visible=vis, **kw)
                 dt = time.perf_counter_ns() - t0
                 R, t = _pose_out(res)
                 e = speed_terms(R, t, Rt, tt)
                 row[label + " batch ns/frame"] = dt / b.shape[0]
                 row[label + " per call ns"] = _per_call_ns(
-                    lambda: estimate_pose(b[0], target, visible=vis[0], gauss_newton=gn), cfg.pose_calls)
+                    lambda: estimate_pose(b[0], target, visible=vis[0], **kw), cfg.pose_calls)
                 row[label + " median rot deg"] = float(np.nanmedian(e["rot_deg"]))
                 row[label + " median pos"] = float(np.nanmedian(e["pos"]))
                 m = min(b.shape[0], 1000)
                 reps = max(1, cfg.pose_frames // m)
                 ns, _ = _core.bench_pose(_target_blob(target), np.ascontiguousarray(b[:m]),
-                                         np.ascontiguousarray(vis[:m], dtype=np.uint8), 1 if gn else 0,
+                                         np.ascontiguousarray(vis[:m], dtype=np.uint8), flag,
                                          reps, cfg.rounds)
                 row[label + " C loop ns/frame"] = float(ns[0].min())
                 row[label + " C loop cpu ns/frame"] = float(ns[1].min())

@@ -155,7 +155,7 @@ def estimate_pose(bearings, target, visible=None, *, gauss_newton: bool = False,
         Finish with Gauss-Newton on the bearing error (slower, optimal).
     olae_passes : 1 or 2
         OLAE hand-off passes (step 5).  1 (default); 2 places the points a
-        second time from the refined pose (a little more accurate, about 15 %
+        second time from the refined pose (a little more accurate, about 20 %
         slower).
     newton_step : bool
         Finish step 5 with one Gauss-Newton step on the object-space error

@@ -359,7 +359,8 @@ done:
 PyDoc_STRVAR(core_estimate_pose_doc,
 "estimate_pose(target, bearings (...,N,3) float64 C-contiguous, visible (...,N) uint8 or None, flags)\n"
 "-> (R (...,3,3), t (...,3), ok (...) bool, triple (...,3) intc, n_candidates (...) intc,\n"
-"    residual_rad (...), residuals_rad (...,N)).  flags: 1 = Gauss-Newton.");
+"    residual_rad (...), residuals_rad (...,N)).  flags (pose.h): 1 = Gauss-Newton, 2 = two OLAE\n"
+"    passes, 4 = no object-space Newton step.");
 
 static PyObject *core_estimate_pose(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -737,7 +738,7 @@ fail:
 PyDoc_STRVAR(bench_pose_doc,
 "bench_pose(target, bearings, visible, flags, reps, rounds) -> (ns, checksum)\n\n"
 "target: the blob of pose_target_init; bearings (M, N, 3) float64; visible\n"
-"(M, N) uint8; flags as estimate_pose (1 = Gauss-Newton).  Runs\n"
+"(M, N) uint8; flags as estimate_pose (1 = Gauss-Newton, 2, 4).  Runs\n"
 "op_estimate_pose over the M frames `reps` times per round; ns per frame,\n"
 "shape (2, rounds): [0] CLOCK_MONOTONIC, [1] CLOCK_THREAD_CPUTIME_ID.");
 
