@@ -64,6 +64,10 @@ class DetectConfig:
     body_contrast: a spot on a bright region (sunlit body) must exceed its local background by this fraction.
     cell: block size of the coarse pre-scan.
     max_blobs: keep at most this many blobs, the brightest (by flux) first.
+    fit_iterations: Gauss-Newton steps of the batched spot fit (full-frame search).
+    window_fit_iterations, window_background_orientations: the same and the background's line directions
+        when tracking (``windows`` given): spots start next to their predictions, a few pixels from
+        anything else, and the fit on the raw pixels sets the positions either way.
     split_rms: a fitted spot whose residual RMS exceeds this fraction of its amplitude (and 3 x the noise) is
         suspected of hiding a second spot (a glint on top of an emitter) and refitted with one more Gaussian.
     split_radius: pixels around a suspect spot that the split fit uses.
@@ -88,6 +92,9 @@ class DetectConfig:
     group_distance: float = 7.0
     fit_radius: float = 3.0
     mosaic_pad: int = 8
+    fit_iterations: int = 3
+    window_fit_iterations: int = 2
+    window_background_orientations: int = 4
     split_rms: float = 0.06
     split_radius: float = 4.0
     split_max_extra: int = 2
@@ -293,14 +300,15 @@ def detect(image: np.ndarray, windows=None, config: DetectConfig | None = None,
             st = stats
         boxes = np.array(_merge_boxes(boxes), dtype=int).reshape(-1, 4)
     rows = []
+    orient = cfg.background_orientations if windows is None else cfg.window_background_orientations
     if windows is not None and cfg.mosaic_pad > 0 and len(boxes) > 1:
-        boxes_left = _detect_mosaic(gray, rgb, boxes, st, cfg, W, H, rows)
+        boxes_left = _detect_mosaic(gray, rgb, boxes, st, cfg, W, H, rows, orient)
     else:
         boxes_left = boxes
     for b in boxes_left:
-        rows.extend(list(r) for r in _detect_window(gray, rgb, b, st, cfg, W, H))
+        rows.extend(list(r) for r in _detect_window(gray, rgb, b, st, cfg, W, H, orientations=orient))
     if cfg.fit_radius > 0:
-        _batch_fit(gray, rows, cfg, W, H)
+        _batch_fit(gray, rows, cfg, W, H, iters=cfg.fit_iterations if windows is None else cfg.window_fit_iterations)
         if cfg.split_max_extra > 0 and cfg.split_rms > 0:
             _split_merged(gray, rgb, rows, st, cfg, W, H)
     blobs = _to_blobs(rows, rgb is not None)
@@ -313,7 +321,7 @@ def detect(image: np.ndarray, windows=None, config: DetectConfig | None = None,
     return blobs
 
 
-def _detect_mosaic(gray, rgb, boxes, st, cfg, W, H, rows) -> list:
+def _detect_mosaic(gray, rgb, boxes, st, cfg, W, H, rows, orientations=None) -> list:
     """Tracking windows in one pass: every window grown by ``mosaic_pad`` real pixels (more than the
     background opening and the re-centring reach), stacked into one tall mosaic, detected once (one set
     of morphology and labelling calls instead of one per window); a spot counts only if its peak lies
@@ -341,7 +349,7 @@ def _detect_mosaic(gray, rgb, boxes, st, cfg, W, H, rows) -> list:
     else:
         mrgb, mgray = None, mos
     Hm = mos.shape[0]
-    found = _detect_window(mgray, mrgb, (0, 0, Wm, Hm), st, cfg, Wm, Hm, depth=1)
+    found = _detect_window(mgray, mrgb, (0, 0, Wm, Hm), st, cfg, Wm, Hm, depth=1, orientations=orientations)
     for r in found:
         mx, my = r[0], r[1]
         t = int(np.searchsorted(offs, my, side="right") - 1)
@@ -444,7 +452,8 @@ def background(img: np.ndarray, length: int = 9, orientations: int = 8) -> np.nd
     return out
 
 
-def _detect_window(gray, rgb, box, st: FrameStats, cfg: DetectConfig, W: int, H: int, depth: int = 0):
+def _detect_window(gray, rgb, box, st: FrameStats, cfg: DetectConfig, W: int, H: int, depth: int = 0,
+                   orientations: int | None = None):
     import cv2
 
     x0, y0, x1, y1 = (int(v) for v in box)
@@ -457,7 +466,7 @@ def _detect_window(gray, rgb, box, st: FrameStats, cfg: DetectConfig, W: int, H:
     # sunlit body and the sky), so spots on the body are measured against the body, not the sky
     kk = cfg.background_kernel
     kernel = np.ones((kk, kk), np.uint8)
-    bgimg = background(wf, kk, cfg.background_orientations)
+    bgimg = background(wf, kk, cfg.background_orientations if orientations is None else orientations)
     resid = wf - bgimg
     thr = max(cfg.k_sigma * st.noise, cfg.min_contrast * st.full_scale)
     binary = (resid > thr) & (resid > cfg.body_contrast * bgimg)
@@ -496,7 +505,7 @@ def _detect_window(gray, rgb, box, st: FrameStats, cfg: DetectConfig, W: int, H:
         if near and depth == 0:
             g = R + kk + 2
             nb = (max(x0 + xx - g, 0), max(y0 + yy - g, 0), min(x0 + xx + g + 1, W), min(y0 + yy + g + 1, H))
-            sub = _detect_window(gray, rgb, nb, st, cfg, W, H, depth=1)
+            sub = _detect_window(gray, rgb, nb, st, cfg, W, H, depth=1, orientations=orientations)
             if sub:
                 d = [np.hypot(r[0] - (x0 + xx), r[1] - (y0 + yy)) for r in sub]
                 j = int(np.argmin(d))

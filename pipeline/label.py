@@ -128,11 +128,31 @@ def _norm_colour(c) -> np.ndarray:
     return np.where(s > 0, c / np.where(s > 0, s, 1), 1 / np.sqrt(3))
 
 
+def _code_cache(target: Target) -> dict:
+    """Per-target constants of the identity codes (rebuilt if the emitters change)."""
+    cache = target.__dict__.setdefault("_orthopose_label_cache", {})
+    key = ("codes", id(target.emitters), len(target.emitters))
+    hit = cache.get(key)
+    if hit is None:
+        ecol = [e.colour for e in target.emitters]
+        has = np.array([c is not None for c in ecol], bool)
+        E = _norm_colour(np.array([c if c is not None else (1, 1, 1) for c in ecol], float).reshape(-1, 3))
+        Em = np.array([ce if ce is not None else (0.5, 0.5, 0.5) for ce in ecol], float).reshape(-1, 3)
+        usable = np.all((np.abs(Em) < 0.05) | (np.abs(Em - 1) < 0.05), axis=1) & (Em > 0.5).any(axis=1)
+        on = Em > 0.5  # (N, 3)
+        ones = np.ones(len(target), bool)
+        ones.setflags(write=False)
+        hit = cache[key] = dict(has=has, any=bool(has.any()), E=E, usable=usable, on=on, ecol=ecol,
+                                blink=any(e.blink for e in target.emitters), ones=ones)
+    return hit
+
+
 def blink_on(target: Target, frame_index: int | None) -> np.ndarray:
     """(N,) bool: emitter is lit in this frame (no blink pattern or no frame index: True)."""
+    cc = _code_cache(target)
+    if frame_index is None or not cc["blink"]:
+        return cc["ones"].copy()
     on = np.ones(len(target), bool)
-    if frame_index is None:
-        return on
     for n, e in enumerate(target.emitters):
         if e.blink:
             on[n] = e.blink[int(frame_index) % len(e.blink)] == "1"
@@ -142,32 +162,32 @@ def blink_on(target: Target, frame_index: int | None) -> np.ndarray:
 def code_compatibility(target: Target, colours: np.ndarray | None, n_blobs: int,
                        frame_index: int | None = None, colour_tol: float = 0.35) -> np.ndarray:
     """(n_blobs, N) bool: blob could be emitter, by colour and blink codes (all True without codes)."""
-    comp = np.ones((n_blobs, len(target)), bool)
-    comp &= blink_on(target, frame_index)[None, :]
-    if colours is not None and n_blobs:
-        ecol = [e.colour for e in target.emitters]
-        has = np.array([c is not None for c in ecol])
-        if has.any():
-            E = _norm_colour(np.array([c if c is not None else (1, 1, 1) for c in ecol]))
-            B = _norm_colour(colours)
-            d = np.linalg.norm(B[:, None, :] - E[None, :, :], axis=-1)
-            comp &= (d <= colour_tol) | ~has[None, :] | _mixture_compatible(colours, ecol)
+    cc = _code_cache(target)
+    comp = np.empty((n_blobs, len(target)), bool)
+    comp[...] = blink_on(target, frame_index)[None, :] if cc["blink"] else True
+    if colours is not None and n_blobs and cc["any"]:
+        B = _norm_colour(colours)
+        d = np.linalg.norm(B[:, None, :] - cc["E"][None, :, :], axis=-1)
+        comp &= (d <= colour_tol) | ~cc["has"][None, :] | _mixture_compatible(colours, cc["ecol"], cc)
     return comp
 
 
-def _mixture_compatible(colours: np.ndarray, ecol: list) -> np.ndarray:
+def _mixture_compatible(colours: np.ndarray, ecol: list, cc: dict | None = None) -> np.ndarray:
     """(n, N) bool: blob colour = emitter colour + some white (a sun glint or the lit body merged into
     the spot): the emitter's lit channels are all near the blob's maximum and its dark channels clearly
     below them.  Emitters with a colour that is not a 0/1 channel pattern get False (distance test only)."""
     c = np.maximum(np.asarray(colours, float).reshape(-1, 3), 0.0)
     mx = c.max(axis=1, keepdims=True)
     c = np.where(mx > 0, c / np.where(mx > 0, mx, 1), 1.0)
-    E = np.array([ce if ce is not None else (0.5, 0.5, 0.5) for ce in ecol], float).reshape(-1, 3)
-    usable = np.all((np.abs(E) < 0.05) | (np.abs(E - 1) < 0.05), axis=1) & (E > 0.5).any(axis=1)
-    on = E > 0.5  # (N, 3)
-    cc = c[:, None, :]
-    lit = np.where(on[None], cc, np.inf).min(axis=2)
-    dark = np.where(on[None], -np.inf, cc).max(axis=2)
+    if cc is None:
+        E = np.array([ce if ce is not None else (0.5, 0.5, 0.5) for ce in ecol], float).reshape(-1, 3)
+        usable = np.all((np.abs(E) < 0.05) | (np.abs(E - 1) < 0.05), axis=1) & (E > 0.5).any(axis=1)
+        on = E > 0.5  # (N, 3)
+    else:
+        usable, on = cc["usable"], cc["on"]
+    cc_ = c[:, None, :]
+    lit = np.where(on[None], cc_, np.inf).min(axis=2)
+    dark = np.where(on[None], -np.inf, cc_).max(axis=2)
     return (lit >= 0.75) & (dark <= lit - 0.15) & usable[None, :]
 
 
@@ -345,7 +365,8 @@ def associate(target: Target, camera: Camera, uv: np.ndarray, R, t, gate_px: flo
         near = d.argmin(axis=1)
         okn = np.isfinite(d[np.arange(N), near]) & (d[np.arange(N), near] <= gate_px)
         if okn.sum() >= 3:
-            sh = np.median(uv[near[okn]] - pred[okn], axis=0)
+            dd = np.sort(uv[near[okn]] - pred[okn], axis=0)  # the median shift (np.median costs ~10x more)
+            sh = 0.5 * (dd[(len(dd) - 1) // 2] + dd[len(dd) // 2])
             if float(np.hypot(*sh)) > 0.25 * gate_px:
                 pred = pred + sh
                 d = np.linalg.norm(pred[:, None, :] - uv[None, :, :], axis=-1)
