@@ -78,7 +78,7 @@ static void fail_out(int n, double R[9], double t[3], int triple[3], double *res
 }
 
 /* X = R p + t */
-static void xform(const double *restrict R, const double *restrict t, const double *restrict p, double *restrict X)
+static inline void xform(const double *restrict R, const double *restrict t, const double *restrict p, double *restrict X)
 {
     X[0] = R[0] * p[0] + R[1] * p[1] + R[2] * p[2] + t[0];
     X[1] = R[3] * p[0] + R[4] * p[1] + R[5] * p[2] + t[1];
@@ -86,7 +86,7 @@ static void xform(const double *restrict R, const double *restrict t, const doub
 }
 
 /* squared chord |b - X/|X||^2 (4 for unusable X) */
-static double chord2(const double b[3], const double X[3])
+static inline double chord2(const double b[3], const double X[3])
 {
     double nx = sqrt(X[0] * X[0] + X[1] * X[1] + X[2] * X[2]), d;
     if (!(nx > 0.0) || !isfinite(nx)) return 4.0;
@@ -106,7 +106,7 @@ static double angle_of(double s, double z)
 }
 
 /* |(bj - bi) x (bk - bi)|^2: (twice) the bearing triangle's area, squared */
-static double tri_score(const double *bi, const double *bj, const double *bk)
+static inline double tri_score(const double *bi, const double *bj, const double *bk)
 {
     const double u0 = bj[0] - bi[0], u1 = bj[1] - bi[1], u2 = bj[2] - bi[2];
     const double v0 = bk[0] - bi[0], v1 = bk[1] - bi[1], v2 = bk[2] - bi[2];
@@ -922,8 +922,13 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
                 return 0;
             }
             mat3_mul(R0, Rp, Rn);
-            /* before the Newton step the refit is redundant (the step solves for t exactly) */
-            if ((newton && pass == npass - 1) || !refit_apply(&F, Ps, nseen, Rn, t0)) {
+            /* before the Newton step neither the refit nor OLAE's own t is needed: the step solves for t
+             * exactly (its result does not depend on the t it starts from; the P3P t stays as its start) */
+            if (newton && pass == npass - 1) {
+                for (k = 0; k < 9; ++k) R0[k] = Rn[k];
+                break;
+            }
+            if (!refit_apply(&F, Ps, nseen, Rn, t0)) {
                 /* singular refit: OLAE's own t = R0 t'', t'' = cu - R'' cb */
                 for (i = 0; i < 3; ++i) tp[i] = cu[i] - (Rp[3 * i] * cb[0] + Rp[3 * i + 1] * cb[1] + Rp[3 * i + 2] * cb[2]);
                 for (i = 0; i < 3; ++i) t0[i] = R0[3 * i] * tp[0] + R0[3 * i + 1] * tp[1] + R0[3 * i + 2] * tp[2];
