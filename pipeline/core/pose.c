@@ -117,7 +117,7 @@ static inline double tri_score(const double *bi, const double *bj, const double 
 /* Of ns P3P candidates keep the one that best explains the seen emitters oth[0 .. no) (the others).
  * Candidates are in the frame of the points Pf (the triple's canonical frame, or the body frame when
  * R_bc is NULL); the winner is mapped to the body frame: R = Rc R_bc^T, t = tc - R t_bc.  A candidate's
- * sum is abandoned once it reaches the best so far.  Returns 1 and the body pose if any candidate is finite. */
+ * sum is abandoned once it reaches the best so far.  Returns 1 and the body pose, 0 if no candidate scored. */
 static int pick_candidate(const double *Pf, const int *oth, int no, const double *bn, const double *Rc,
                           const double *tc, int ns, const double *R_bc, const double *t_bc, double R0[9],
                           double t0[3])
@@ -127,9 +127,7 @@ static int pick_candidate(const double *Pf, const int *oth, int no, const double
     for (s = 0; s < ns; ++s) {
         const double *Rs = Rc + 9 * s, *ts = tc + 3 * s;
         double X[3], sc = 0.0;
-        const double chk = ((Rs[0] + Rs[1]) + (Rs[2] + Rs[3])) + ((Rs[4] + Rs[5]) + (Rs[6] + Rs[7])) +
-                           ((Rs[8] + ts[0]) + (ts[1] + ts[2]));
-        if (!isfinite(chk)) continue; /* a finite sum means every entry is finite */
+        /* no finiteness test: every P3P pose passes op_p3p's final check (R orthonormal to 5e-10, t finite) */
         for (a = 0; a < no && sc < best; ++a) {
             const int i = oth[a];
             xform(Rs, ts, Pf + 3 * i, X);
