@@ -738,16 +738,20 @@ def _batch_fit(gray, rows, cfg, W, H, iters: int = 3):
     rel = np.sqrt(np.mean(res * res, axis=1)) / A  # residual RMS of the last iterate, fraction of the amplitude
     imax = np.argmax(res, axis=1)  # where a second spot would be (fields 11-15 of the row, see _split_merged)
     peak2 = np.zeros(k, bool)
-    bad = np.flatnonzero(rel > cfg.split_rms) if cfg.split_max_extra > 0 and cfg.split_rms > 0 else []
+    # a poor fit, or one widened beyond the PSF (two spots fitted as one), may hide a second spot
+    wide = s > 1.15 * cfg.psf_sigma
+    bad = np.flatnonzero((rel > cfg.split_rms) | wide) if cfg.split_max_extra > 0 and cfg.split_rms > 0 else []
     if len(bad):
-        peak2[bad] = _peaked_batch(gray, W, H, (cx + ox[imax])[bad], (cy + oy[imax])[bad], (cx + u)[bad],
+        # (a widened fit is no model to judge a second peak by: the split pass fits and judges it)
+        peak2[bad] = wide[bad] | _peaked_batch(gray, W, H, (cx + ox[imax])[bad], (cy + oy[imax])[bad], (cx + u)[bad],
                                    (cy + v)[bad], A[bad], s[bad])
     for q, n in enumerate(idx):
         nu, nv = cx[q] + u[q], cy[q] + v[q]
         if np.isfinite(nu) and np.isfinite(nv) and abs(nu - rows[n][0]) <= 1.5 and abs(nv - rows[n][1]) <= 1.5:
             rows[n][0], rows[n][1] = float(nu), float(nv)
         rows[n][8] = "fit"
-        _set_rms(rows[n], float(rel[q]), float(rel[q] * A[q]))
+        # a widened fit counts as a poor one (field 9 is what the split pass looks at)
+        _set_rms(rows[n], float(max(rel[q], 2 * cfg.split_rms if wide[q] else 0.0)), float(rel[q] * A[q]))
         rows[n].extend([float(A[q]), float(s[q]), float(cx[q] + ox[imax[q]]), float(cy[q] + oy[imax[q]]),
                         bool(peak2[q])])
 
@@ -951,7 +955,7 @@ def _split_merged(gray, rgb, rows, st: FrameStats, cfg: DetectConfig, W: int, H:
             continue
         if not (fit[4] > cfg.split_rms * max(float(rows[n][3]), 1e-6) and fit[4] > floor):
             if rows[n][8] == "unfit":  # never fitted (a chain of spots, or its group fit failed): take this one
-                _take_fit(rows, mem, hold, fit, None, 1.5)
+                _take_fit(rows, mem, hold, fit, None, cfg.min_separation)
             continue
         accepted = None
         for _ in range(int(cfg.split_max_extra)):
@@ -989,7 +993,7 @@ def _split_merged(gray, rgb, rows, st: FrameStats, cfg: DetectConfig, W: int, H:
             accepted = new
         if accepted is None:
             if rows[n][8] == "unfit":
-                _take_fit(rows, mem, hold, fit, None, 1.5)
+                _take_fit(rows, mem, hold, fit, None, cfg.min_separation)
             continue
         u, v, A, s, rms = accepted[:5]
         k = len(u)

@@ -181,3 +181,34 @@ def test_histogram_frame_statistics_equal_numpy_medians(dtype):
         noise = np.std(near) if near.size > 10 else 1.4826 * mad
         assert s.background == bg
         assert s.noise == pytest.approx(noise, rel=1e-5, abs=1e-6)
+
+
+@pytest.mark.parametrize("sep,seed", [(2.3, 21), (2.6, 24), (3.0, 22), (3.5, 25)])
+def test_glint_merged_into_an_emitter_is_split_off(sep, seed):
+    """A white glint 2-3.5 px from a blue emitter is one peak (no dip between them): the detector fits two
+    spots and gives the emitter its own position and its own (blue) colour.  (Closer than ~2 px, 1.5 PSF
+    sigmas, the pair is one spot to within the noise: it stays one blob between the two.)"""
+    rng = np.random.default_rng(seed)
+    emitter = np.array([80.3 + rng.uniform(-0.5, 0.5), 60.6 + rng.uniform(-0.5, 0.5)])
+    ang = rng.uniform(0, 2 * np.pi)
+    glint = emitter + sep * np.array([np.cos(ang), np.sin(ang)])
+    img = spot_image((120, 160), np.array([emitter, glint]), [130.0, 100.0], seed=seed, noise=0.7,
+                     colours=[(0, 0, 1), (1, 1, 1)])
+    b = detect(img)
+    assert len(b) == 2
+    j = int(np.argmin(np.linalg.norm(b.uv - emitter, axis=1)))
+    assert np.linalg.norm(b.uv[j] - emitter) < 0.2
+    assert b.colour[j][2] == 1.0 and max(b.colour[j][:2]) < 0.35  # blue, not the pair's mixture
+    assert np.linalg.norm(b.uv[1 - j] - glint) < 0.3
+
+
+def test_an_emitter_on_a_lit_corner_is_not_split():
+    """Next to the corner of a sunlit face the one-spot fit is poor too (a step is no Gaussian), but no
+    second spot is made up there."""
+    uv = np.array([[60.4, 50.3]])
+    img = spot_image((120, 160), uv, [150.0], seed=23).astype(float)
+    img[52:90, 62:120] += 50.0  # a lit face whose corner is 2 px from the emitter
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    for windows in (None, windows_around(uv + 0.8, 8, img.shape)):
+        b = detect(img, windows=windows)
+        assert len(b) == 1 and np.linalg.norm(b.uv[0] - uv[0]) < 0.15

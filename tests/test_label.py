@@ -183,3 +183,43 @@ def test_vertex_visibility_shortcut_equals_the_segment_test(name):
     T.__dict__["_orthopose_label_cache"][("vertex_signs", id(T.emitters), len(T.emitters))] = None
     slow = expected_visible(T, Rs, ts, None, None, 10.0)
     assert 0.2 < fast.mean() < 0.8 and np.array_equal(fast, slow)
+
+
+def test_a_glint_on_an_emitter_is_no_ambiguity():
+    """A second spot a pixel from an emitter (a glint on it) gives two equally good labellings that differ
+    only in which spot that emitter takes: the identities are the same, so the frame is not 'ambiguous'."""
+    target, cam = coloured("1u"), load_camera("lowcost640")
+    rng = np.random.default_rng(31)
+    for _ in range(20):
+        uv, col, truth, R, t = scene(target, cam, rng, n_false=0, noise=0.05)
+        e = int(np.flatnonzero(truth >= 0)[0])
+        ang = rng.uniform(0, 2 * np.pi)
+        uv2 = np.vstack([uv, uv[truth[e]] + 0.9 * np.array([np.cos(ang), np.sin(ang)])])
+        col2 = np.vstack([col, col[truth[e]]])
+        comp = code_compatibility(target, col2, len(uv2))
+        lab = search(target, cam, uv2, cam.bearings(uv2), LabelConfig(), comp)
+        assert lab.ok and not lab.ambiguous
+        m = lab.blob_of >= 0
+        proj = cam.project(target.positions @ R.T + t)
+        assert np.all(np.linalg.norm(uv2[lab.blob_of[m]] - proj[m], axis=1) < 1.2)
+
+
+def test_associate_ignores_a_glint_at_a_stale_prediction():
+    """The prediction is a frame old: every emitter moved ~2 px the same way.  A glint sitting right at
+    the stale prediction of an emitter the prediction wrongly calls visible must not be taken for it."""
+    target, cam = coloured("1u"), load_camera("lowcost640")
+    rng = np.random.default_rng(32)
+    R, t = rot(rng), np.array([0.02, -0.01, 1.5])
+    vis = expected_visible(target, R, t, cam)
+    proj = cam.project(target.positions @ R.T + t)
+    shift = np.array([1.6, -1.1])
+    pred = proj - shift  # where the stale pose puts every emitter
+    hidden = int(np.flatnonzero(~vis)[0])
+    ids = np.flatnonzero(vis)
+    uv = np.vstack([proj[ids], pred[hidden] + [0.3, 0.2]])  # the true spots, then the glint
+    vis_pred = vis.copy()
+    vis_pred[hidden] = True
+    for check in (False, True):
+        bo = associate(target, cam, uv, R, t, 3.0, pred_uv=pred, visible=vis_pred, shift_check=check)
+        assert np.all(bo[ids] == np.arange(len(ids)))
+        assert (bo[hidden] == len(ids)) != check  # taken without the check, left alone with it
