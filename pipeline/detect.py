@@ -897,7 +897,7 @@ def _take_fit(rows, mem, hold, fit, cols, max_move: float) -> None:
     flux = A * 2 * np.pi * s * s
     for j, q in enumerate(mem):
         r = rows[q]
-        if hold[j] or r[6] or np.hypot(u[j] - r[0], v[j] - r[1]) > max_move:
+        if hold[j] or r[6] or r[8] != "unfit" or np.hypot(u[j] - r[0], v[j] - r[1]) > max_move:
             continue
         r[0], r[1], r[2], r[3] = float(u[j]), float(v[j]), float(flux[j]), float(A[j])
         if cols is not None:
@@ -930,6 +930,8 @@ def _split_merged(gray, rgb, rows, st: FrameStats, cfg: DetectConfig, W: int, H:
     reach = Rs + 3.0 * float(cfg.psf_sigma)
     for n in sus:
         r = rows[n]
+        if r[8] == "split":
+            continue  # placed by an earlier split in this loop
         if len(r) > 15 and not r[15]:
             continue  # a lone spot whose misfit is no second spot (the body's corner or edge next to it)
         if not (math.isfinite(r[0]) and math.isfinite(r[1])):
@@ -948,7 +950,8 @@ def _split_merged(gray, rgb, rows, st: FrameStats, cfg: DetectConfig, W: int, H:
         sel = ((Xg - c[0]) ** 2 + (Yg - c[1]) ** 2 <= Rs * Rs + 0.5) & (zg < st.full_scale - 0.5)
         X, Y, z = Xg[sel].astype(float), Yg[sel].astype(float), zg[sel]
         P = allp[mem]
-        hold = np.hypot(P[:, 0] - c[0], P[:, 1] - c[1]) > Rs
+        # held: centres off the disk (only their wings are seen) and spots an earlier split has placed
+        hold = (np.hypot(P[:, 0] - c[0], P[:, 1] - c[1]) > Rs) | np.array([rows[q][8] == "split" for q in mem])
         fit = _fit_spots(z, X, Y, P[:, 0], P[:, 1], [max(float(rows[q][3]), 1.0) for q in mem],
                          float(cfg.psf_sigma), fixed=hold)
         if fit is None:
@@ -1015,6 +1018,7 @@ def _split_merged(gray, rgb, rows, st: FrameStats, cfg: DetectConfig, W: int, H:
             r[0], r[1], r[2], r[3] = float(u[j]), float(v[j]), float(flux[j]), float(A[j])
             if cols is not None:
                 r[7] = cols[j]
+            r[8] = "split"  # placed by this split: held by any later one
             _set_rms(r, rms / max(float(A[j]), 1e-6), rms)
         for j in ex:
             rows.append([float(u[j]), float(v[j]), float(flux[j]), float(A[j]), int(round(2 * np.pi * s * s)), 1.0,
