@@ -308,7 +308,8 @@ def detect(image: np.ndarray, windows=None, config: DetectConfig | None = None,
     for b in boxes_left:
         rows.extend(list(r) for r in _detect_window(gray, rgb, b, st, cfg, W, H, orientations=orient))
     if cfg.fit_radius > 0:
-        _batch_fit(gray, rows, cfg, W, H, iters=cfg.fit_iterations if windows is None else cfg.window_fit_iterations)
+        _batch_fit(gray, rows, cfg, W, H, iters=cfg.fit_iterations if windows is None else cfg.window_fit_iterations,
+                   margin=max(cfg.k_sigma * st.noise, cfg.min_contrast * st.full_scale))
         if cfg.split_max_extra > 0 and cfg.split_rms > 0:
             _split_merged(gray, rgb, rows, st, cfg, W, H)
     blobs = _to_blobs(rows, rgb is not None)
@@ -675,7 +676,7 @@ def _stencil(radius: float):
     return _STENCILS[key]
 
 
-def _batch_fit(gray, rows, cfg, W, H, iters: int = 3):
+def _batch_fit(gray, rows, cfg, W, H, iters: int = 3, margin: float = 0.0):
     """Gaussian + background-plane fit of every lone spot at once (batched Gauss-Newton over a disk of
     radius ``fit_radius`` around each spot): the same model as :func:`_fit_gaussians`, a fraction of its
     per-spot cost."""
@@ -739,12 +740,12 @@ def _batch_fit(gray, rows, cfg, W, H, iters: int = 3):
     imax = np.argmax(res, axis=1)  # where a second spot would be (fields 11-15 of the row, see _split_merged)
     peak2 = np.zeros(k, bool)
     # a poor fit, or one widened beyond the PSF (two spots fitted as one), may hide a second spot
-    wide = s > 1.15 * cfg.psf_sigma
+    wide = s > 1.3 * cfg.psf_sigma
     bad = np.flatnonzero((rel > cfg.split_rms) | wide) if cfg.split_max_extra > 0 and cfg.split_rms > 0 else []
     if len(bad):
         # (a widened fit is no model to judge a second peak by: the split pass fits and judges it)
         peak2[bad] = wide[bad] | _peaked_batch(gray, W, H, (cx + ox[imax])[bad], (cy + oy[imax])[bad], (cx + u)[bad],
-                                   (cy + v)[bad], A[bad], s[bad])
+                                   (cy + v)[bad], A[bad], s[bad], margin=margin)
     for q, n in enumerate(idx):
         nu, nv = cx[q] + u[q], cy[q] + v[q]
         if np.isfinite(nu) and np.isfinite(nv) and abs(nu - rows[n][0]) <= 1.5 and abs(nv - rows[n][1]) <= 1.5:
@@ -865,11 +866,16 @@ def _peaked(gray, W: int, H: int, x: float, y: float, u, v, A, s: float, core_r:
 
 
 _WIN9 = np.mgrid[-4:5, -4:5].reshape(2, -1)  # (dy, dx) offsets of a 9 x 9 window
+_D9 = np.hypot(_WIN9[0], _WIN9[1])
+_CLIMB9 = np.flatnonzero(_D9 <= 1.5)  # the pixels a climb of 1.5 px may end on
+_RING9 = np.array([(np.hypot(_WIN9[0] - _WIN9[0][j], _WIN9[1] - _WIN9[1][j]) >= 2.0) &
+                   (np.hypot(_WIN9[0] - _WIN9[0][j], _WIN9[1] - _WIN9[1][j]) <= 3.5) for j in _CLIMB9])
 
 
-def _peaked_batch(gray, W: int, H: int, x, y, u, v, A, s, climb: float = 1.5) -> np.ndarray:
+def _peaked_batch(gray, W: int, H: int, x, y, u, v, A, s, margin: float = 0.0) -> np.ndarray:
     """:func:`_peaked` for many lone spots at once (one spot each subtracted, core = one pixel, after a
-    climb of ``climb`` px).  Spots whose window leaves the frame get True (the per-spot path decides)."""
+    climb of 1.5 px), by at least ``margin`` (the detection threshold: a second spot must be one).  Spots
+    whose window leaves the frame get True (the per-spot path decides)."""
     xi, yi = np.rint(x).astype(int), np.rint(y).astype(int)
     ok = (xi >= 4) & (yi >= 4) & (xi < W - 4) & (yi < H - 4)
     out = np.ones(len(xi), bool)
@@ -879,15 +885,12 @@ def _peaked_batch(gray, W: int, H: int, x, y, u, v, A, s, climb: float = 1.5) ->
     dy, dx = _WIN9
     Yw = yi[:, None] + dy[None]
     Xw = xi[:, None] + dx[None]  # (m, 81)
-    z = np.asarray(gray[Yw, Xw] if not isinstance(gray, _WindowGray) else
-                   _gray(gray.rgb[Yw, Xw]), dtype=np.float64)
-    part = z - A[:, None] * np.exp(-((Xw - u[:, None]) ** 2 + (Yw - v[:, None]) ** 2) / (2 * (s * s)[:, None]))
-    d0 = np.hypot(dx, dy)
-    j = np.argmax(np.where(d0[None] <= climb, part, -np.inf), axis=1)
-    px, py = dx[j], dy[j]
-    dn = np.hypot(dx[None] - px[:, None], dy[None] - py[:, None])
-    ring = np.where((dn >= 2.0) & (dn <= 3.5), part, -np.inf).max(axis=1)
-    out[np.flatnonzero(ok)] = part[np.arange(len(j)), j] > ring
+    z = np.asarray(gray[Yw, Xw], dtype=np.float64)
+    ex, ey = Xw - u[:, None], Yw - v[:, None]
+    part = z - A[:, None] * np.exp((ex * ex + ey * ey) * (-0.5 / (s * s))[:, None])
+    jc = np.argmax(part[:, _CLIMB9], axis=1)
+    ring = np.where(_RING9[jc], part, -np.inf).max(axis=1)
+    out[ok] = part[np.arange(len(jc)), _CLIMB9[jc]] > ring + margin  # a second spot above the threshold
     return out
 
 
