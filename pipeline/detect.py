@@ -544,8 +544,8 @@ def _measure_spots(resid, wf, rgb, bgimg, todo, x0, y0, x1, y1, R, inv2, st, cfg
     off = np.arange(-R, R + 1)
     yy_ = Y0[:, None] + off
     xx_ = X0[:, None] + off
-    iy = np.clip(yy_, 0, h - 1)[:, :, None]
-    ix = np.clip(xx_, 0, w - 1)[:, None, :]
+    iy = np.minimum(np.maximum(yy_, 0), h - 1)[:, :, None]
+    ix = np.minimum(np.maximum(xx_, 0), w - 1)[:, None, :]
     inside = ((yy_ >= 0) & (yy_ < h))[:, :, None] & ((xx_ >= 0) & (xx_ < w))[:, None, :]
     wgt = np.maximum(resid[iy, ix], 0.0).astype(np.float64)  # (n, 2R+1, 2R+1): [spot, y, x]
     wgt *= inside  # pixels off the window weigh nothing (as if the window were clipped)
@@ -583,7 +583,7 @@ def _measure_spots(resid, wf, rgb, bgimg, todo, x0, y0, x1, y1, R, inv2, st, cfg
     dx, dy = xs - mx[:, None], ys - my[:, None]
     sxx = (px * dx * dx).sum(axis=1) / ssum
     syy = (py * dy * dy).sum(axis=1) / ssum
-    sxy = np.einsum("ny,nyx,nx->n", dy, ww, dx) / ssum
+    sxy = ((ww * dx[:, None, :]).sum(axis=2) * dy).sum(axis=1) / ssum
     tr, det = sxx + syy, sxx * syy - sxy * sxy
     disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0.0))
     l1, l2 = tr / 2 + disc, np.maximum(tr / 2 - disc, 1e-12)
