@@ -23,6 +23,13 @@ How it works (full-frame search on 1024x1024 in a few milliseconds of Python):
    ``group_distance`` fitted jointly).  The plane absorbs the sunlit body next to an emitter at a box
    corner far better than any background subtracted beforehand.  Saturated spots keep the windowed
    centroid.  Spots near a window edge are re-measured in a window centred on them.
+5. *Merged spots* (:func:`_split_merged`): a sun glint within a few pixels of an emitter merges with it
+   into one peak, pulling the centroid and mixing the colour.  A spot the fit explains badly (residual
+   RMS > ``split_rms`` of its amplitude, a fit widened beyond 1.3 PSF sigmas, a clipped top, a chain of
+   spots no group fit could take) whose residual is a peak of the frame (not a sunlit body's corner or
+   edge, which are steps) is refitted with its neighbours plus one more Gaussian (Levenberg-Marquardt);
+   the extra spot stays only if it explains the pixels far better.  Each spot of a split gets its own
+   colour.  Closer than ~2 px (1.5 PSF sigmas) a pair is one spot to within the noise and stays one.
 
 When tracking, :func:`detect` takes ``windows`` (boxes around predicted positions, see
 :func:`windows_around`), skips steps 1-2 and takes the threshold from the windows' border pixels.  The

@@ -37,7 +37,16 @@ per blob over ``(hypotheses, emitters)`` arrays (a few MB at the 70 000 worst ca
 Symmetric targets without identity codes (the plain 1U and 3U presets: 8
 identical vertex emitters on a box) are labelled only up to the body's
 symmetry; :class:`Labelling` then has ``ambiguous=True`` and, when a prior pose
-is given, the hypothesis nearest to it is chosen.
+is given, the hypothesis nearest to it is chosen.  Only labellings that name
+some spot differently count as ties: two that differ just in which of two
+spots a pixel or two apart (an emitter and a glint on it) one emitter takes
+are the same identification.
+
+While tracking, :func:`associate` first estimates the common image shift of
+the prediction (the median over the nearest pairs) and, when it is more than a
+quarter of the gate, matches again around the shifted prediction with half the
+gate: a glint that happens to sit at the stale prediction of an emitter the
+prediction wrongly calls visible is then not taken for it.
 """
 from __future__ import annotations
 
