@@ -285,22 +285,25 @@ def _tau_frame(f):
 def _cardano_root(x, Pt):
     """Cardano's ``y - Pt / y`` with ``y = cbrt(x)``, ``x >= 0``, as the C core computes it.
 
-    Exponent / 3 bit estimate of the cube root, one Halley step ``y1``; the
-    second Halley step ``y = y1 N / M`` (``N = rho + 2``, ``M = 2 rho + 1``,
-    ``rho = y1^3 / x``) is folded with the division by ``y``:
-    ``y - Pt / y = (y1^2 N^2 - Pt M^2) / (y1 N M)``.  0 for ``x = 0``.
+    Exponent / 3 bit estimate ``y0`` of the cube root, two Halley steps and the
+    division by ``y`` over one division: with ``t = y0^3 / x``, ``a = t + 2``,
+    ``b = 2 t + 1`` the first step is ``y1 = y0 a / b``, the second
+    ``y = y1 N / M`` (``N = rho + 2``, ``M = 2 rho + 1``, ``rho = y1^3 / x``), and
+    ``y - Pt / y = (y0^2 a^2 N'^2 - Pt b^2 M'^2) / (y0 a b N' M')`` with
+    ``N' = t a^3 + 2 b^3``, ``M' = 2 t a^3 + b^3``.  0 for ``x = 0``.
     """
     x = np.asarray(x, dtype=np.float64)
     pos = x > 0.0
     xs = np.where(pos, x, 1.0)
-    ix = 1.0 / xs
-    y = (xs.view(np.uint64) // np.uint64(3) + np.uint64(0x2A9F7893782DA1CE)).view(np.float64)
-    y3 = y * y * y
-    y = y * ((y3 + 2.0 * xs) / (2.0 * y3 + xs))
-    rho = y * y * y * ix
-    N = rho + 2.0
-    M = 2.0 * rho + 1.0
-    v = (y * y * N * N - Pt * M * M) / (y * N * M)
+    y0 = (xs.view(np.uint64) // np.uint64(3) + np.uint64(0x2A9F7893782DA1CE)).view(np.float64)
+    t = y0 * y0 * y0 * (1.0 / xs)
+    a = t + 2.0
+    b = 2.0 * t + 1.0
+    ta3 = t * (a * a * a)
+    b3 = b * b * b
+    Np = ta3 + 2.0 * b3
+    Mp = 2.0 * ta3 + b3
+    v = (y0 * y0 * (a * a) * (Np * Np) - Pt * (b * b) * (Mp * Mp)) / (y0 * a * b * Np * Mp)
     return np.where(pos, v, np.where(x == 0.0, 0.0, x))
 
 

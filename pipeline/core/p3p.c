@@ -160,26 +160,31 @@ static inline const double *op_tau_frame(const double f[9], double fn[9], op_tau
     return op_tau_unit(f, T) ? f : 0;
 }
 
-/* Cardano's y - Pt / y with y = cbrt(x), x >= 0: the bit estimate, one Halley
- * step y1, and the second Halley step y = y1 N / M (N = rho + 2, M = 2 rho + 1,
- * rho = y1^3 / x) folded with the division by y:
- * y - Pt / y = (y1^2 N^2 - Pt M^2) / (y1 N M), one division instead of two
- * in a row (1 / x is computed beside the first step).  0 for x = 0. */
+/* Cardano's y - Pt / y with y = cbrt(x), x >= 0: the bit estimate y0, two Halley
+ * steps and the division by y, all over one division.  With t = y0^3 / x (1 / x
+ * runs beside the bit estimate), a = t + 2, b = 2t + 1: the first step is
+ * y1 = y0 a / b, rho = y1^3 / x = t a^3 / b^3; the second is y = y1 N / M,
+ * N = rho + 2 = N' / b^3, M = 2 rho + 1 = M' / b^3 (N' = t a^3 + 2 b^3,
+ * M' = 2 t a^3 + b^3), so y - Pt / y = (y1^2 N^2 - Pt M^2) / (y1 N M) =
+ * (y0^2 a^2 N'^2 - Pt b^2 M'^2) / (y0 a b N' M'); every factor but y0 and Pt
+ * is near 3^k (t = 1 to the bit estimate's 3 %), so nothing overflows that the
+ * two-division form would not.  0 for x = 0. */
 static double op_cardano_root(double x, double Pt)
 {
     uint64_t i;
-    double y, y3, ix, rho, N, M;
+    double y0, t, a, b, ta3, b3, Np, Mp;
     if (!(x > 0.0)) return x > 0.0 || x == 0.0 ? 0.0 : x; /* 0 -> 0, NaN stays NaN */
-    ix = 1.0 / x;
     memcpy(&i, &x, sizeof i);
     i = i / 3u + UINT64_C(0x2A9F7893782DA1CE);
-    memcpy(&y, &i, sizeof y);
-    y3 = y * y * y;
-    y *= (y3 + 2.0 * x) / (2.0 * y3 + x);
-    rho = y * y * y * ix;
-    N = rho + 2.0;
-    M = 2.0 * rho + 1.0;
-    return (y * y * N * N - Pt * M * M) / (y * N * M);
+    memcpy(&y0, &i, sizeof y0);
+    t = y0 * y0 * y0 * (1.0 / x);
+    a = t + 2.0;
+    b = 2.0 * t + 1.0;
+    ta3 = t * (a * a * a);
+    b3 = b * b * b;
+    Np = ta3 + 2.0 * b3;
+    Mp = 2.0 * ta3 + b3;
+    return (y0 * y0 * (a * a) * (Np * Np) - Pt * (b * b) * (Mp * Mp)) / (y0 * a * b * Np * Mp);
 }
 
 static double op_quartic_eval(double A, double B, double C, double D, double x)
