@@ -491,7 +491,15 @@ def search(target: Target, camera: Camera, uv: np.ndarray, bearings: np.ndarray,
         if res is None:
             continue
         total += res["hypotheses"]
-        pool.extend(_refine_candidates(target, camera, xy_all, bearings, comp, res["cands"], cfg, frame_index))
+        cands = res["cands"]
+        got = _refine_candidates(target, camera, xy_all, bearings, comp, cands[:cfg.refine_top], cfg, frame_index)
+        if not got and len(cands) > cfg.refine_top:
+            # every one of the best few failed refinement (hypotheses that took glints for hidden emitters
+            # score more inliers than the right one): refine the runners-up too, all of them, so that a
+            # symmetric tie among them is still seen
+            got = _refine_candidates(target, camera, xy_all, bearings, comp, cands[cfg.refine_top:], cfg,
+                                     frame_index)
+        pool.extend(got)
         pool.sort(key=lambda c: (-c["inliers"], c["missing"], c["rms"]))
         if pool and pool[0]["inliers"] >= cfg.min_inliers and pool[0]["missing"] == 0:
             break
@@ -580,12 +588,30 @@ def _refine_candidates(target, camera, xy_all, bearings, comp, cands, cfg, frame
         m = bo >= 0
         if m.sum() < 3:
             continue
-        Xc = P @ R.T + t
-        if np.any(Xc[m, 2] <= 0):
-            continue
-        proj = Xc[:, :2] / Xc[:, 2:3]
-        e2 = ((proj[m] - xy_all[bo[m]]) ** 2).sum(-1)
-        if np.any(e2 > g2):
+        fits = False
+        for _drop in range(2):
+            Xc = P @ R.T + t
+            if np.any(Xc[m, 2] <= 0):
+                break
+            proj = Xc[:, :2] / Xc[:, 2:3]
+            e2 = ((proj[m] - xy_all[bo[m]]) ** 2).sum(-1)
+            if not np.any(e2 > g2):
+                fits = True
+                break
+            # a label the refined pose cannot place (a glint a hypothesis took for a hidden emitter): drop
+            # the worst one and refine again, while 4 remain
+            if m.sum() <= cfg.min_inliers:
+                break
+            bo = bo.copy()
+            bo[np.flatnonzero(m)[int(np.argmax(e2))]] = -1
+            m = bo >= 0
+            b = np.full((N, 3), np.nan)
+            b[m] = bearings[bo[m]]
+            pr = estimate_pose(b, target, gauss_newton=True)
+            if not bool(pr.ok):
+                break
+            R, t = np.asarray(pr.R), np.asarray(pr.t)
+        if not fits:
             continue
         vis = expected_visible(target, R, t, None, frame_index, -cfg.cone_margin_deg)
         out.append(dict(blob_of=bo, R=R, t=t, inliers=int(m.sum()), missing=int((vis & ~m).sum()),
@@ -676,7 +702,7 @@ def _search_stage(target, camera, P, xy_all, bearings, comp, m, skip_below, gate
         seen.add(tb)
         cands.append(dict(key=float(key[q]), blob_of=bo, R=Rh[q], t=th[q], inliers=int(inl[q]),
                           missing=int(missing[q]), rms=float(rms[q])))
-        if len(cands) >= cfg.refine_top:
+        if len(cands) >= 4 * cfg.refine_top:  # the first refine_top are refined; the rest if none survives
             break
     return dict(cands=cands, hypotheses=H)
 
