@@ -682,7 +682,7 @@ def time_tables(t: dict, md: bool = False) -> str:
 
 # --------------------------------------------------------------------------- part 3: noise (ch. V.H)
 
-NOISE_METHODS = ("P3P + 4th point", "P3P + OLAE", "P3P + OLAE + GN", "cv2 AP3P (4 pts)",
+NOISE_METHODS = ("P3P + 4th point", "P3P + OLAE, no Newton step (thesis)", "P3P + OLAE", "P3P + OLAE + GN", "cv2 AP3P (4 pts)",
                  "cv2 IPPE_SQUARE (square face)", "cv2 SQPNP (all visible)", "cv2 ITERATIVE (all visible)")
 
 
@@ -879,7 +879,7 @@ def run_noise(cfg: Config, prog: Progress) -> dict:
         ok4 = [c for c in cases if c["vis"].sum() >= 4]
         bb = np.ascontiguousarray([c["b"] for c in ok4])
         vv = np.ascontiguousarray([c["vis"] for c in ok4], dtype=np.uint8)
-        for m, flag in (("P3P + OLAE", 0), ("P3P + OLAE + GN", 1)):
+        for m, flag in (("P3P + OLAE, no Newton step (thesis)", 4), ("P3P + OLAE", 0), ("P3P + OLAE + GN", 1)):
             ns, _ = _core.bench_pose(_target_blob(target), bb, vv, flag, 1, 3)
             c_loop.setdefault(m, []).append((float(ns[0].min()), float(ns[1].min()), len(ok4)))
         cells: dict = {}
@@ -903,6 +903,7 @@ def run_noise(cfg: Config, prog: Progress) -> dict:
                 results[name] = (r, dt)
 
             if vis.sum() >= 4:
+                timed("P3P + OLAE, no Newton step (thesis)", lambda: _pose_out(estimate_pose(b, target, visible=vis, newton_step=False)))
                 timed("P3P + OLAE", lambda: _pose_out(estimate_pose(b, target, visible=vis)))
                 timed("P3P + OLAE + GN", lambda: _pose_out(estimate_pose(b, target, visible=vis,
                                                                          gauss_newton=True)))
@@ -1371,7 +1372,8 @@ def headline(report: dict) -> list[str]:
     nz = report.get("noise")
     if nz and nz.get("common_cases"):
         sm = nz["summary"]
-        keys = ["P3P + 4th point", "P3P + OLAE", "P3P + OLAE + GN", "cv2 AP3P (4 pts)", "cv2 SQPNP (all visible)",
+        keys = ["P3P + 4th point", "P3P + OLAE, no Newton step (thesis)", "P3P + OLAE", "P3P + OLAE + GN", "cv2 AP3P (4 pts)",
+                "cv2 SQPNP (all visible)",
                 "cv2 ITERATIVE (all visible)"]
         out.append(f"Noise study, median SPEED score over the {nz['common_cases']} cases all methods solved: " +
                    ", ".join(f"{k} {sm[k]['median_speed_common']:.3g}" for k in keys
