@@ -785,6 +785,7 @@ def _fit_spots(z, X, Y, u, v, A, s, iters: int = 12, fixed=None):
     npar = p.size
     if z.size < npar + 3:
         return None
+    a_cap = 4.0 * max(float(np.max(p[2 * k:3 * k])), float(z.max()) - float(z.min()), 1.0)
     xc, yc = float(X.mean()), float(Y.mean())
     Xo, Yo = X - xc, Y - yc
 
@@ -829,7 +830,7 @@ def _fit_spots(z, X, Y, u, v, A, s, iters: int = 12, fixed=None):
                 step[k:2 * k][hold] = 0.0
             q = p + step
             q[:2 * k] = p[:2 * k] + np.clip(step[:2 * k], -1.0, 1.0)
-            q[2 * k:3 * k] = np.maximum(q[2 * k:3 * k], 1e-6)
+            q[2 * k:3 * k] = np.minimum(np.maximum(q[2 * k:3 * k], 1e-6), a_cap)  # a spot seen by its wing only
             q[3 * k] = min(max(q[3 * k], 0.5), 3.0)
             r_new = model(q)
             c_new = float(r_new[0] @ r_new[0])
@@ -902,12 +903,14 @@ def _peaked_batch(gray, W: int, H: int, x, y, u, v, A, s, margin: float = 0.0) -
 
 
 def _take_fit(rows, mem, hold, fit, cols, max_move: float) -> None:
-    """Members of a joint fit whose position was free take its result (moved at most ``max_move``)."""
+    """Members of a joint fit whose position was free and that were never fitted (a chain of spots, a
+    failed group fit, a clipped top: clipped pixels are left out of the joint fit) take its result
+    (moved at most ``max_move``)."""
     u, v, A, s, rms = fit[:5]
     flux = A * 2 * np.pi * s * s
     for j, q in enumerate(mem):
         r = rows[q]
-        if hold[j] or r[6] or r[8] != "unfit" or np.hypot(u[j] - r[0], v[j] - r[1]) > max_move:
+        if hold[j] or r[8] not in ("unfit", "kept") or np.hypot(u[j] - r[0], v[j] - r[1]) > max_move:
             continue
         r[0], r[1], r[2], r[3] = float(u[j]), float(v[j]), float(flux[j]), float(A[j])
         if cols is not None:
@@ -967,8 +970,8 @@ def _split_merged(gray, rgb, rows, st: FrameStats, cfg: DetectConfig, W: int, H:
         if fit is None:
             continue
         if not (fit[4] > cfg.split_rms * max(float(rows[n][3]), 1e-6) and fit[4] > floor):
-            if rows[n][8] == "unfit":  # never fitted (a chain of spots, or its group fit failed): take this one
-                _take_fit(rows, mem, hold, fit, None, cfg.min_separation)
+            if rows[n][8] in ("unfit", "kept"):  # never fitted (a chain of spots, or its group fit failed): take this one
+                _take_fit(rows, mem, hold, fit, None, Rs)
             continue
         accepted = None
         for _ in range(int(cfg.split_max_extra)):
@@ -1005,8 +1008,8 @@ def _split_merged(gray, rgb, rows, st: FrameStats, cfg: DetectConfig, W: int, H:
             fit = new
             accepted = new
         if accepted is None:
-            if rows[n][8] == "unfit":
-                _take_fit(rows, mem, hold, fit, None, cfg.min_separation)
+            if rows[n][8] in ("unfit", "kept"):
+                _take_fit(rows, mem, hold, fit, None, Rs)
             continue
         u, v, A, s, rms = accepted[:5]
         k = len(u)
