@@ -491,14 +491,14 @@ def search(target: Target, camera: Camera, uv: np.ndarray, bearings: np.ndarray,
         if res is None:
             continue
         total += res["hypotheses"]
-        cands = res["cands"]
-        got = _refine_candidates(target, camera, xy_all, bearings, comp, cands[:cfg.refine_top], cfg, frame_index)
-        if not got and len(cands) > cfg.refine_top:
+        got = _refine_candidates(target, camera, xy_all, bearings, comp, res["cands"], cfg, frame_index)
+        if not got:
             # every one of the best few failed refinement (hypotheses that took glints for hidden emitters
-            # score more inliers than the right one): refine the runners-up too, all of them, so that a
-            # symmetric tie among them is still seen
-            got = _refine_candidates(target, camera, xy_all, bearings, comp, cands[cfg.refine_top:], cfg,
-                                     frame_index)
+            # score more inliers than the right one): refine the runners-up too (3 x as many, all of them,
+            # so that a symmetric tie among them is still seen)
+            more = res["more"]()
+            if more:
+                got = _refine_candidates(target, camera, xy_all, bearings, comp, more, cfg, frame_index)
         pool.extend(got)
         pool.sort(key=lambda c: (-c["inliers"], c["missing"], c["rms"]))
         if pool and pool[0]["inliers"] >= cfg.min_inliers and pool[0]["missing"] == 0:
@@ -689,22 +689,30 @@ def _search_stage(target, camera, P, xy_all, bearings, comp, m, skip_below, gate
         rms = np.sqrt(np.where(matched, dmin, 0).sum(axis=1) / np.maximum(matched.sum(axis=1), 1))
     # lexicographic key: inliers, then fewer missing, then lower rms
     key = inl * 1e6 - missing * 1e3 - np.minimum(rms / gate, 0.999) * 1e2
-    # the best few distinct labellings go on to refinement
+    # the best few distinct labellings go on to refinement (more, lazily, if none of them survives)
     order = np.argsort(-key)
-    cands, seen = [], set()
-    for q in order[:400]:
-        if inl[q] < cfg.min_inliers - 1:
-            break
-        bo = _unique_labels(j[q], matched[q], dmin[q])
-        tb = tuple(bo)
-        if tb in seen:
-            continue
-        seen.add(tb)
-        cands.append(dict(key=float(key[q]), blob_of=bo, R=Rh[q], t=th[q], inliers=int(inl[q]),
-                          missing=int(missing[q]), rms=float(rms[q])))
-        if len(cands) >= 4 * cfg.refine_top:  # the first refine_top are refined; the rest if none survives
-            break
-    return dict(cands=cands, hypotheses=H)
+    seen: set = set()
+    pos = [0]
+
+    def take(n):
+        out = []
+        while pos[0] < min(len(order), 400) and len(out) < n:
+            q = order[pos[0]]
+            pos[0] += 1
+            if inl[q] < cfg.min_inliers - 1:
+                pos[0] = len(order)
+                break
+            bo = _unique_labels(j[q], matched[q], dmin[q])
+            tb = tuple(bo)
+            if tb in seen:
+                continue
+            seen.add(tb)
+            out.append(dict(key=float(key[q]), blob_of=bo, R=Rh[q], t=th[q], inliers=int(inl[q]),
+                            missing=int(missing[q]), rms=float(rms[q])))
+        return out
+
+    cands = take(cfg.refine_top)
+    return dict(cands=cands, hypotheses=H, more=lambda: take(3 * cfg.refine_top))
 
 
 def _unique_labels(j, matched, dmin) -> np.ndarray:
