@@ -34,6 +34,7 @@ def main() -> int:
     ap.add_argument("--work", help="folder for the rendered sequences and track outputs (default: a temp dir)")
     a = ap.parse_args()
     work = a.work or tempfile.mkdtemp(prefix="track_table_")
+    os.makedirs(work, exist_ok=True)
     for n in ("1u", "3u"):
         coloured_target(n, os.path.join(work, f"{n}.yaml"))
     srcs = {"sample: 3U approach 15 -> 1 m": SAMPLE}
