@@ -105,6 +105,12 @@ class DetectConfig:
     split_rms: float = 0.06
     split_radius: float = 4.0
     split_max_extra: int = 2
+    sector_radius: float = 6.0
+    sector_harmonics: int = 3
+    sector_contrast: float = 6.0
+    sector_iterations: int = 3
+    sector_min_separation: float = 5.5
+    sector_free_vertex: bool = True
 
 
 @dataclass
@@ -319,6 +325,8 @@ def detect(image: np.ndarray, windows=None, config: DetectConfig | None = None,
                    margin=max(cfg.k_sigma * st.noise, cfg.min_contrast * st.full_scale))
         if cfg.split_max_extra > 0 and cfg.split_rms > 0:
             _split_merged(gray, rgb, rows, st, cfg, W, H)
+        if cfg.sector_radius > 0:
+            _sector_refit(gray, rows, st, cfg, W, H)
     blobs = _to_blobs(rows, rgb is not None)
     if len(blobs) > 1:
         blobs = _dedupe(blobs)
@@ -762,6 +770,148 @@ def _batch_fit(gray, rows, cfg, W, H, iters: int = 3, margin: float = 0.0):
         _set_rms(rows[n], float(max(rel[q], 2 * cfg.split_rms if wide[q] else 0.0)), float(rel[q] * A[q]))
         rows[n].extend([float(A[q]), float(s[q]), float(cx[q] + ox[imax[q]]), float(cy[q] + oy[imax[q]]),
                         bool(peak2[q])])
+
+
+def _sector_refit(gray, rows, st: FrameStats, cfg: DetectConfig, W: int, H: int) -> None:
+    """Final positions of spots on the corner of a sunlit body.  An emitter at a box vertex sits at the
+    apex of the lit faces: the background around it is a set of sectors with their vertex at the spot
+    (constant along rays from it), a step through the spot that the fit's plane cannot represent, so
+    the fitted centroid is pulled into the lit sector (about 0.01 px per DN of the sector's brightness
+    for a 90 degree sector).  Spots whose surround (an annulus out to ``sector_radius``, the other
+    spots' fitted Gaussians subtracted) spans more than ``sector_contrast`` x the noise between its
+    10th and 90th percentiles are refitted over the whole disk of ``sector_radius`` with the Gaussian,
+    the plane and ``sector_harmonics`` angular harmonics about the spot centre (cos k theta, sin k theta:
+    any sector profile constant along rays; the first harmonic is what biased the position, higher ones
+    are orthogonal to it).  The outer pixels pin the harmonics, so the position costs ~1.5x the
+    plane-only fit's noise, paid only by spots on a lit surround.  A dark surround keeps the plane fit."""
+    allp = np.array([r[:2] for r in rows], float)
+    if len(rows) > 1:
+        dd = np.hypot(allp[:, None, 0] - allp[None, :, 0], allp[:, None, 1] - allp[None, :, 1])
+        np.fill_diagonal(dd, np.inf)
+        alone = ~(dd < cfg.sector_min_separation).any(axis=1)
+    else:
+        alone = np.ones(1, bool)
+    # spots closer together than sector_min_separation: the lit faces between them end within the disk,
+    # so the surround is no set of sectors from either spot (a far target's box is a blob): plane fit kept
+    cand = [n for n, r in enumerate(rows)
+            if r[8] == "fit" and not r[6] and alone[n] and math.isfinite(r[0]) and math.isfinite(r[1])]
+    if not cand:
+        return
+    R, ox, oy, oxi, oyi = _stencil(cfg.sector_radius)
+    cx = np.array([int(round(rows[n][0])) for n in cand])
+    cy = np.array([int(round(rows[n][1])) for n in cand])
+    ok = (cx - R >= 0) & (cy - R >= 0) & (cx + R < W) & (cy + R < H)
+    if not ok.any():
+        return
+    cand = [n for n, o in zip(cand, ok) if o]
+    cx, cy = cx[ok], cy[ok]
+    k = len(cand)
+    z = np.asarray(gray[cy[:, None] + oyi[None], cx[:, None] + oxi[None]], dtype=np.float64)  # (k, P)
+    u = np.array([rows[n][0] for n in cand]) - cx
+    v = np.array([rows[n][1] for n in cand]) - cy
+    amp = np.array([float(r[11]) if len(r) > 12 else max(float(r[3]), 1e-6) for r in rows])
+    sig = np.array([float(r[12]) if len(r) > 12 else float(cfg.psf_sigma) for r in rows])
+    A = amp[cand].copy()
+    s = np.minimum(np.maximum(sig[cand].copy(), 0.6), 2.5)
+    # every other spot's light is subtracted; pixels within 2 px of another spot's centre are left out
+    Xa = cx[:, None] + ox[None]
+    Ya = cy[:, None] + oy[None]
+    wgt = (z < st.full_scale - 0.5).astype(np.float64)
+    if len(rows) > 1:
+        dall = np.hypot(allp[None, :, 0] - cx[:, None], allp[None, :, 1] - cy[:, None])  # (k, N)
+        for q, n in enumerate(cand):
+            for m in np.flatnonzero(dall[q] <= R + 4.0 * sig.max()):
+                if m == n or not np.all(np.isfinite(allp[m])):
+                    continue
+                ex, ey = Xa[q] - allp[m, 0], Ya[q] - allp[m, 1]
+                e2 = ex * ex + ey * ey
+                z[q] -= amp[m] * np.exp(-e2 / (2 * sig[m] * sig[m]))
+                wgt[q, e2 < 4.0] = 0.0
+    # the gate: a surround with a step (the lit sectors) or any other structure well above the noise
+    dx = ox[None] - u[:, None]
+    dy = oy[None] - v[:, None]
+    r2 = dx * dx + dy * dy
+    ring = (r2 >= 3.5 * 3.5) & (wgt > 0)
+    zr = np.where(ring, z, np.nan)
+    lo, hi = np.nanpercentile(zr, [10, 90], axis=1) if ring.any() else (np.zeros(k), np.zeros(k))
+    lim = max(cfg.sector_contrast * max(st.noise, 0.5), 2.0)
+    go = np.flatnonzero(np.isfinite(hi - lo) & (hi - lo > lim) & (ring.sum(axis=1) >= 24))
+    if not go.size:
+        return
+    z, wgt, u, v, A, s, cx, cy = z[go], wgt[go], u[go], v[go], A[go], s[go], cx[go], cy[go]
+    u0, v0 = u.copy(), v.copy()
+    k = len(go)
+    K = int(cfg.sector_harmonics)
+    free = bool(cfg.sector_free_vertex)
+    nb = 3 + 2 * K  # offset, plane, harmonics
+    npar = 4 + nb + (2 if free else 0)
+    J = np.zeros((k, ox.size, npar))
+    J[:, :, 4] = 1.0
+    J[:, :, 5] = ox
+    J[:, :, 6] = oy
+    bg = np.zeros((k, nb))
+    bg[:, 0] = np.median(z, axis=1)
+    a, b = u.copy(), v.copy()  # the sectors' common vertex: starts at the spot
+    good = np.ones(k, bool)
+    for _ in range(max(int(cfg.sector_iterations), 1)):
+        dx = ox[None] - u[:, None]
+        dy = oy[None] - v[:, None]
+        r2 = dx * dx + dy * dy
+        wx = ox[None] - a[:, None]
+        wy = oy[None] - b[:, None]
+        rw = np.sqrt(wx * wx + wy * wy)
+        c1 = np.where(rw > 0.25, wx / np.maximum(rw, 1e-9), 0.0)
+        s1 = np.where(rw > 0.25, wy / np.maximum(rw, 1e-9), 0.0)
+        ck, sk = c1, s1
+        dH = np.zeros_like(c1)  # d/dtheta of the harmonic series at the current coefficients
+        for h in range(K):  # cos/sin of (h+1) theta by the angle-addition recurrence
+            J[:, :, 7 + 2 * h] = ck
+            J[:, :, 8 + 2 * h] = sk
+            dH += (h + 1) * (-bg[:, 3 + 2 * h, None] * sk + bg[:, 4 + 2 * h, None] * ck)
+            ck, sk = ck * c1 - sk * s1, sk * c1 + ck * s1
+        if free:
+            rw2 = np.maximum(rw * rw, 1.0)
+            J[:, :, 4 + nb] = dH * wy / rw2  # d theta / d a = (y - b) / r^2
+            J[:, :, 5 + nb] = -dH * wx / rw2
+        s2 = (s * s)[:, None]
+        g = np.exp(-r2 / (2 * s2))
+        Ag = g * A[:, None]
+        J[:, :, 0] = g
+        J[:, :, 1] = Ag * dx / s2
+        J[:, :, 2] = Ag * dy / s2
+        J[:, :, 3] = Ag * r2 / (s2 * s[:, None])
+        model = Ag + (J[:, :, 4:4 + nb] @ bg[..., None])[..., 0]
+        res = (z - model) * wgt
+        Jw = J * wgt[..., None]
+        Jt = Jw.transpose(0, 2, 1)
+        JtJ = Jt @ Jw
+        dg = JtJ.reshape(k, npar * npar)[:, :: npar + 1]
+        dg *= 1.0 + 1e-9
+        if free:  # the vertex columns vanish while the harmonics are zero (the first step)
+            dg[:, 4 + nb:] += 1e-6 * dg.max(axis=1, keepdims=True) + 1e-9
+        try:
+            step = np.linalg.solve(JtJ, Jt @ res[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            return
+        fin = np.all(np.isfinite(step), axis=1)
+        good &= fin
+        step[~fin] = 0.0
+        A = np.maximum(A + step[:, 0], 1e-6)
+        du, dv = np.clip(step[:, 1], -0.5, 0.5), np.clip(step[:, 2], -0.5, 0.5)
+        u, v = u + du, v + dv
+        s = np.minimum(np.maximum(s + step[:, 3], 0.4), 4.0)
+        bg += step[:, 4:4 + nb]
+        if free:
+            a = a + np.clip(step[:, 4 + nb], -1.0, 1.0)
+            b = b + np.clip(step[:, 5 + nb], -1.0, 1.0)
+            far = np.hypot(a - u, b - v) > 3.0
+            a[far], b[far] = u[far], v[far]
+        else:
+            a, b = u, v
+    good &= (np.hypot(u - u0, v - v0) <= 1.0) & np.isfinite(u) & np.isfinite(v)
+    for q in np.flatnonzero(good):
+        r = rows[cand[go[q]]]
+        r[0], r[1] = float(cx[q] + u[q]), float(cy[q] + v[q])
 
 
 def _set_rms(row, rel: float, absolute: float | None = None):
