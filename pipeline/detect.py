@@ -108,7 +108,7 @@ class DetectConfig:
     sector_radius: float = 6.0
     sector_harmonics: int = 3
     sector_contrast: float = 6.0
-    sector_iterations: int = 3
+    sector_iterations: int = 2
     sector_min_separation: float = 5.5
     sector_free_vertex: bool = True
 
@@ -814,28 +814,29 @@ def _sector_refit(gray, rows, st: FrameStats, cfg: DetectConfig, W: int, H: int)
     A = amp[cand].copy()
     s = np.minimum(np.maximum(sig[cand].copy(), 0.6), 2.5)
     # every other spot's light is subtracted; pixels within 2 px of another spot's centre are left out
-    Xa = cx[:, None] + ox[None]
-    Ya = cy[:, None] + oy[None]
     wgt = (z < st.full_scale - 0.5).astype(np.float64)
     if len(rows) > 1:
+        fin = np.all(np.isfinite(allp), axis=1)
         dall = np.hypot(allp[None, :, 0] - cx[:, None], allp[None, :, 1] - cy[:, None])  # (k, N)
-        for q, n in enumerate(cand):
-            for m in np.flatnonzero(dall[q] <= R + 4.0 * sig.max()):
-                if m == n or not np.all(np.isfinite(allp[m])):
-                    continue
-                ex, ey = Xa[q] - allp[m, 0], Ya[q] - allp[m, 1]
-                e2 = ex * ex + ey * ey
-                z[q] -= amp[m] * np.exp(-e2 / (2 * sig[m] * sig[m]))
-                wgt[q, e2 < 4.0] = 0.0
+        dall[np.arange(k), cand] = np.inf
+        near = np.flatnonzero(fin & (dall <= R + 4.0 * sig.max()).any(axis=0))
+        if near.size:
+            ex = (cx[:, None] + ox[None])[:, :, None] - allp[near, 0][None, None]  # (k, P, m)
+            ey = (cy[:, None] + oy[None])[:, :, None] - allp[near, 1][None, None]
+            e2 = ex * ex + ey * ey
+            am = np.where(np.isfinite(dall[:, near]), amp[near][None], 0.0)  # (k, m): not the spot itself
+            z -= (np.exp(e2 * (-0.5 / (sig[near] * sig[near]))) * am[:, None, :]).sum(axis=2)
+            wgt[((e2 < 4.0) & (am[:, None, :] > 0)).any(axis=2)] = 0.0
     # the gate: a surround with a step (the lit sectors) or any other structure well above the noise
     dx = ox[None] - u[:, None]
     dy = oy[None] - v[:, None]
-    r2 = dx * dx + dy * dy
-    ring = (r2 >= 3.5 * 3.5) & (wgt > 0)
-    zr = np.where(ring, z, np.nan)
-    lo, hi = np.nanpercentile(zr, [10, 90], axis=1) if ring.any() else (np.zeros(k), np.zeros(k))
+    ring = (dx * dx + dy * dy >= 3.5 * 3.5) & (wgt > 0)
+    nr = ring.sum(axis=1)
+    zs = np.sort(np.where(ring, z, np.inf), axis=1)
+    ik = np.arange(k)
+    lo, hi = zs[ik, (0.1 * nr).astype(int)], zs[ik, (0.9 * nr).astype(int)]
     lim = max(cfg.sector_contrast * max(st.noise, 0.5), 2.0)
-    go = np.flatnonzero(np.isfinite(hi - lo) & (hi - lo > lim) & (ring.sum(axis=1) >= 24))
+    go = np.flatnonzero((nr >= 24) & (hi - lo > lim))
     if not go.size:
         return
     z, wgt, u, v, A, s, cx, cy = z[go], wgt[go], u[go], v[go], A[go], s[go], cx[go], cy[go]
@@ -843,73 +844,75 @@ def _sector_refit(gray, rows, st: FrameStats, cfg: DetectConfig, W: int, H: int)
     k = len(go)
     K = int(cfg.sector_harmonics)
     free = bool(cfg.sector_free_vertex)
-    nb = 3 + 2 * K  # offset, plane, harmonics
+    nb = 3 + 2 * K  # offset, plane, K cosines, K sines
     npar = 4 + nb + (2 if free else 0)
+    hk = np.arange(1, K + 1, dtype=float)
     J = np.zeros((k, ox.size, npar))
     J[:, :, 4] = 1.0
     J[:, :, 5] = ox
     J[:, :, 6] = oy
     bg = np.zeros((k, nb))
-    bg[:, 0] = np.median(z, axis=1)
-    a, b = u.copy(), v.copy()  # the sectors' common vertex: starts at the spot
-    good = np.ones(k, bool)
-    for _ in range(max(int(cfg.sector_iterations), 1)):
-        dx = ox[None] - u[:, None]
-        dy = oy[None] - v[:, None]
+    a, b = u, v  # the sectors' common vertex: starts at the spot
+    n_it = max(int(cfg.sector_iterations), 1)
+    dgi = np.arange(npar) * (npar + 1)
+    for it in range(n_it):
+        last = it == n_it - 1
+        dx = ox - u[:, None]
+        dy = oy - v[:, None]
         r2 = dx * dx + dy * dy
-        wx = ox[None] - a[:, None]
-        wy = oy[None] - b[:, None]
-        rw = np.sqrt(wx * wx + wy * wy)
-        c1 = np.where(rw > 0.25, wx / np.maximum(rw, 1e-9), 0.0)
-        s1 = np.where(rw > 0.25, wy / np.maximum(rw, 1e-9), 0.0)
-        ck, sk = c1, s1
-        dH = np.zeros_like(c1)  # d/dtheta of the harmonic series at the current coefficients
-        for h in range(K):  # cos/sin of (h+1) theta by the angle-addition recurrence
-            J[:, :, 7 + 2 * h] = ck
-            J[:, :, 8 + 2 * h] = sk
-            dH += (h + 1) * (-bg[:, 3 + 2 * h, None] * sk + bg[:, 4 + 2 * h, None] * ck)
-            ck, sk = ck * c1 - sk * s1, sk * c1 + ck * s1
-        if free:
-            rw2 = np.maximum(rw * rw, 1.0)
-            J[:, :, 4 + nb] = dH * wy / rw2  # d theta / d a = (y - b) / r^2
-            J[:, :, 5 + nb] = -dH * wx / rw2
+        if it and free:
+            wx, wy = ox - a[:, None], oy - b[:, None]
+            rw2 = wx * wx + wy * wy
+        else:  # the vertex is the spot
+            wx, wy, rw2 = dx, dy, r2
+        inv = 1.0 / np.sqrt(np.maximum(rw2, 0.0625))
+        inv[rw2 <= 0.0625] = 0.0  # the vertex pixel has no angle
+        c1, s1 = wx * inv, wy * inv
+        J[:, :, 7] = c1
+        J[:, :, 7 + K] = s1
+        for h in range(1, K):  # cos, sin of (h+1) theta by the angle-addition recurrence
+            ck, sk = J[:, :, 6 + h], J[:, :, 6 + K + h]
+            J[:, :, 7 + h] = ck * c1 - sk * s1
+            J[:, :, 7 + K + h] = sk * c1 + ck * s1
+        if free and it:
+            # d/dtheta of the harmonic series at the current coefficients, times d theta / d(a, b)
+            dH = (J[:, :, 7 + K:7 + 2 * K] @ (-hk * bg[:, 3:3 + K])[..., None]
+                  + J[:, :, 7:7 + K] @ (hk * bg[:, 3 + K:])[..., None])[..., 0] / np.maximum(rw2, 1.0)
+            J[:, :, 4 + nb] = dH * wy
+            J[:, :, 5 + nb] = -dH * wx
         s2 = (s * s)[:, None]
-        g = np.exp(-r2 / (2 * s2))
+        g = np.exp(r2 * (-0.5 / s2))
         Ag = g * A[:, None]
+        q = Ag / s2
         J[:, :, 0] = g
-        J[:, :, 1] = Ag * dx / s2
-        J[:, :, 2] = Ag * dy / s2
-        J[:, :, 3] = Ag * r2 / (s2 * s[:, None])
-        model = Ag + (J[:, :, 4:4 + nb] @ bg[..., None])[..., 0]
-        res = (z - model) * wgt
-        Jw = J * wgt[..., None]
-        Jt = Jw.transpose(0, 2, 1)
-        JtJ = Jt @ Jw
-        dg = JtJ.reshape(k, npar * npar)[:, :: npar + 1]
-        dg *= 1.0 + 1e-9
-        if free:  # the vertex columns vanish while the harmonics are zero (the first step)
-            dg[:, 4 + nb:] += 1e-6 * dg.max(axis=1, keepdims=True) + 1e-9
+        J[:, :, 1] = q * dx
+        J[:, :, 2] = q * dy
+        J[:, :, 3] = q * r2 / s[:, None]
+        res = (z - Ag - (J[:, :, 4:4 + nb] @ bg[..., None])[..., 0]) * wgt
+        Jt = (J * wgt[..., None]).transpose(0, 2, 1)
+        JtJ = Jt @ J  # (the weights are 0 or 1)
+        JtJ.reshape(k, npar * npar)[:, dgi] += 1e-6  # vertex columns are zero in the first step
         try:
             step = np.linalg.solve(JtJ, Jt @ res[..., None])[..., 0]
         except np.linalg.LinAlgError:
             return
-        fin = np.all(np.isfinite(step), axis=1)
-        good &= fin
-        step[~fin] = 0.0
+        u = u + np.minimum(np.maximum(step[:, 1], -0.5), 0.5)
+        v = v + np.minimum(np.maximum(step[:, 2], -0.5), 0.5)
+        if last:
+            break
         A = np.maximum(A + step[:, 0], 1e-6)
-        du, dv = np.clip(step[:, 1], -0.5, 0.5), np.clip(step[:, 2], -0.5, 0.5)
-        u, v = u + du, v + dv
         s = np.minimum(np.maximum(s + step[:, 3], 0.4), 4.0)
         bg += step[:, 4:4 + nb]
-        if free:
-            a = a + np.clip(step[:, 4 + nb], -1.0, 1.0)
-            b = b + np.clip(step[:, 5 + nb], -1.0, 1.0)
-            far = np.hypot(a - u, b - v) > 3.0
-            a[far], b[far] = u[far], v[far]
+        if free and it:
+            a = a + np.minimum(np.maximum(step[:, 4 + nb], -1.0), 1.0)
+            b = b + np.minimum(np.maximum(step[:, 5 + nb], -1.0), 1.0)
+            far = (a - u) ** 2 + (b - v) ** 2 > 9.0
+            if far.any():
+                a, b = np.where(far, u, a), np.where(far, v, b)
         else:
             a, b = u, v
-    good &= (np.hypot(u - u0, v - v0) <= 1.0) & np.isfinite(u) & np.isfinite(v)
-    for q in np.flatnonzero(good):
+    good = ((u - u0) ** 2 + (v - v0) ** 2 <= 1.0) & np.isfinite(u) & np.isfinite(v)
+    for q in np.flatnonzero(good).tolist():
         r = rows[cand[go[q]]]
         r[0], r[1] = float(cx[q] + u[q]), float(cy[q] + v[q])
 

@@ -204,11 +204,67 @@ def test_glint_merged_into_an_emitter_is_split_off(sep, seed):
 
 def test_an_emitter_on_a_lit_corner_is_not_split():
     """Next to the corner of a sunlit face the one-spot fit is poor too (a step is no Gaussian), but no
-    second spot is made up there."""
-    uv = np.array([[60.4, 50.3]])
-    img = spot_image((120, 160), uv, [150.0], seed=23).astype(float)
-    img[52:90, 62:120] += 50.0  # a lit face whose corner is 2 px from the emitter
-    img = np.clip(img, 0, 255).astype(np.uint8)
-    for windows in (None, windows_around(uv + 0.8, 8, img.shape)):
-        b = detect(img, windows=windows)
-        assert len(b) == 1 and np.linalg.norm(b.uv[0] - uv[0]) < 0.15
+    second spot is made up there; and the centroid is not dragged onto the face: with the face's corner
+    0.5-2 px off the emitter (a box vertex next to, not under, the emitter) the median error stays
+    below 0.1 px (the plane-only fit: ~0.15-0.25 px), in the full-frame search and when tracking."""
+    errs = []
+    for seed in range(12):
+        rng = np.random.default_rng(100 + seed)
+        uv = np.array([[60.0, 50.0]]) + rng.uniform(-0.5, 0.5, 2)
+        img = spot_image((120, 160), uv, [150.0], seed=23 + seed).astype(float)
+        off = seed % 3
+        img[50 + off:90, 60 + off:120] += 50.0  # a lit face whose corner is 0.5-2.5 px from the emitter
+        img = np.clip(img, 0, 255).astype(np.uint8)
+        for windows in (None, windows_around(uv + 0.8, 8, img.shape)):
+            b = detect(img, windows=windows)
+            assert len(b) == 1
+            errs.append(float(np.linalg.norm(b.uv[0] - uv[0])))
+    assert np.median(errs) < 0.1 and max(errs) < 0.3, errs
+
+
+def _lit_quad(sep, wedge, seed, noise=0.5, n=25):
+    """4 emitters (PSF sigma 1.2 px, peak 150) at the corners of a lit square of side ``sep`` px and
+    brightness ``wedge`` DN (the faces of a box meeting at each emitter, pixel-centre sampled): the
+    radial (outward) errors of the detected centroids."""
+    rng = np.random.default_rng(seed)
+    H, W = 120, 160
+    yy, xx = np.mgrid[0:H, 0:W]
+    rad = []
+    for _ in range(n):
+        c = np.array([80.0, 60.0]) + rng.uniform(-0.5, 0.5, 2)
+        ang = rng.uniform(0, np.pi / 2)
+        pts = c + sep / np.sqrt(2) * np.array([[np.cos(ang + k * np.pi / 2), np.sin(ang + k * np.pi / 2)]
+                                               for k in range(4)])
+        img = np.zeros((H, W))
+        # inside the convex quadrilateral: on the inner side of every edge
+        inside = np.ones((H, W), bool)
+        for k in range(4):
+            p, q = pts[k], pts[(k + 1) % 4]
+            inside &= (q[0] - p[0]) * (yy - p[1]) - (q[1] - p[1]) * (xx - p[0]) > 0
+        img += wedge * inside
+        for p in pts:
+            img += 150 * np.exp(-((xx - p[0]) ** 2 + (yy - p[1]) ** 2) / (2 * 1.2 ** 2))
+        img += rng.normal(0, noise, img.shape)
+        img = np.clip(np.round(img), 0, 255).astype(np.uint8)
+        b = detect(img)
+        for p in pts:
+            j = int(np.argmin(np.linalg.norm(b.uv - p, axis=1)))
+            e = b.uv[j] - p
+            assert np.linalg.norm(e) < 1.0
+            rad.append(float(e @ (p - c)) / np.linalg.norm(p - c))
+    return np.array(rad)
+
+
+@pytest.mark.parametrize("sep,wedge", [(12, 15.0), (8, 50.0), (25, 50.0)])
+def test_emitters_on_a_lit_box_corner_are_not_pulled_inwards(sep, wedge):
+    """A plane background cannot represent the lit faces meeting at an emitter (a sector with its vertex
+    at the spot): it pulled centroids 0.064 px (15 DN faces) to 0.2 px (50 DN) into the body.  The
+    sector model (angular harmonics about the vertex) leaves a mean radial bias of a few thousandths."""
+    rad = _lit_quad(sep, wedge, seed=sep)
+    assert abs(np.mean(rad)) < 0.01 + 0.0006 * wedge, np.mean(rad)  # plane fit: -0.064 (15), -0.20 (50)
+
+
+def test_dark_surround_keeps_the_plane_fit():
+    """Emitters with nothing lit around them are measured as before: no bias, no extra noise."""
+    rad = _lit_quad(12, 0.0, seed=3)
+    assert abs(np.mean(rad)) < 0.002 and np.std(rad) < 0.008
