@@ -772,6 +772,17 @@ def _batch_fit(gray, rows, cfg, W, H, iters: int = 3, margin: float = 0.0):
                         bool(peak2[q])])
 
 
+_RINGS: dict = {}
+
+
+def _ring_mask(ox, oy, r0: float = 3.5):
+    """Stencil pixels at least ``r0`` from its centre (cached by stencil size)."""
+    key = (ox.size, r0)
+    if key not in _RINGS:
+        _RINGS[key] = ox * ox + oy * oy >= r0 * r0
+    return _RINGS[key]
+
+
 def _sector_refit(gray, rows, st: FrameStats, cfg: DetectConfig, W: int, H: int) -> None:
     """Final positions of spots on the corner of a sunlit body.  An emitter at a box vertex sits at the
     apex of the lit faces: the background around it is a set of sectors with their vertex at the spot
@@ -784,64 +795,59 @@ def _sector_refit(gray, rows, st: FrameStats, cfg: DetectConfig, W: int, H: int)
     any sector profile constant along rays; the first harmonic is what biased the position, higher ones
     are orthogonal to it).  The outer pixels pin the harmonics, so the position costs ~1.5x the
     plane-only fit's noise, paid only by spots on a lit surround.  A dark surround keeps the plane fit."""
-    allp = np.array([r[:2] for r in rows], float)
-    if len(rows) > 1:
-        dd = np.hypot(allp[:, None, 0] - allp[None, :, 0], allp[:, None, 1] - allp[None, :, 1])
-        np.fill_diagonal(dd, np.inf)
-        alone = ~(dd < cfg.sector_min_separation).any(axis=1)
-    else:
-        alone = np.ones(1, bool)
-    # spots closer together than sector_min_separation: the lit faces between them end within the disk,
-    # so the surround is no set of sectors from either spot (a far target's box is a blob): plane fit kept
-    cand = [n for n, r in enumerate(rows)
-            if r[8] == "fit" and not r[6] and alone[n] and math.isfinite(r[0]) and math.isfinite(r[1])]
+    cand = [n for n, r in enumerate(rows) if r[8] == "fit" and not r[6]]
     if not cand:
         return
+    allp = np.array([r[:2] for r in rows], float)
+    pc = allp[cand]
     R, ox, oy, oxi, oyi = _stencil(cfg.sector_radius)
-    cx = np.array([int(round(rows[n][0])) for n in cand])
-    cy = np.array([int(round(rows[n][1])) for n in cand])
-    ok = (cx - R >= 0) & (cy - R >= 0) & (cx + R < W) & (cy + R < H)
-    if not ok.any():
-        return
-    cand = [n for n, o in zip(cand, ok) if o]
-    cx, cy = cx[ok], cy[ok]
+    d2 = (pc[:, None, 0] - allp[None, :, 0]) ** 2 + (pc[:, None, 1] - allp[None, :, 1]) ** 2  # (k, N)
+    d2[np.arange(len(cand)), cand] = np.inf
+    c = np.rint(pc)
+    # spots closer together than sector_min_separation: the lit faces between them end within the disk,
+    # so the surround is no set of sectors from either spot (a far target's box is a blob): plane fit kept
+    ok = ((d2.min(axis=1) >= cfg.sector_min_separation ** 2) & (c[:, 0] >= R) & (c[:, 1] >= R)
+          & (c[:, 0] < W - R) & (c[:, 1] < H - R))  # (NaN positions fail every comparison)
+    if not ok.all():
+        if not ok.any():
+            return
+        sel = np.flatnonzero(ok)
+        cand = [cand[q] for q in sel]
+        pc, d2, c = pc[sel], d2[sel], c[sel]
     k = len(cand)
-    z = np.asarray(gray[cy[:, None] + oyi[None], cx[:, None] + oxi[None]], dtype=np.float64)  # (k, P)
-    u = np.array([rows[n][0] for n in cand]) - cx
-    v = np.array([rows[n][1] for n in cand]) - cy
+    cx, cy = c[:, 0].astype(int), c[:, 1].astype(int)
+    Xa, Ya = cx[:, None] + oxi, cy[:, None] + oyi
+    z = np.asarray(gray[Ya, Xa], dtype=np.float64)  # (k, P)
+    u, v = pc[:, 0] - cx, pc[:, 1] - cy
     amp = np.array([float(r[11]) if len(r) > 12 else max(float(r[3]), 1e-6) for r in rows])
     sig = np.array([float(r[12]) if len(r) > 12 else float(cfg.psf_sigma) for r in rows])
-    A = amp[cand].copy()
-    s = np.minimum(np.maximum(sig[cand].copy(), 0.6), 2.5)
+    A = amp[cand]
+    s = np.minimum(np.maximum(sig[cand], 0.6), 2.5)
     # every other spot's light is subtracted; pixels within 2 px of another spot's centre are left out
-    wgt = (z < st.full_scale - 0.5).astype(np.float64)
-    if len(rows) > 1:
-        fin = np.all(np.isfinite(allp), axis=1)
-        dall = np.hypot(allp[None, :, 0] - cx[:, None], allp[None, :, 1] - cy[:, None])  # (k, N)
-        dall[np.arange(k), cand] = np.inf
-        near = np.flatnonzero(fin & (dall <= R + 4.0 * sig.max()).any(axis=0))
-        if near.size:
-            ex = (cx[:, None] + ox[None])[:, :, None] - allp[near, 0][None, None]  # (k, P, m)
-            ey = (cy[:, None] + oy[None])[:, :, None] - allp[near, 1][None, None]
-            e2 = ex * ex + ey * ey
-            am = np.where(np.isfinite(dall[:, near]), amp[near][None], 0.0)  # (k, m): not the spot itself
-            z -= (np.exp(e2 * (-0.5 / (sig[near] * sig[near]))) * am[:, None, :]).sum(axis=2)
-            wgt[((e2 < 4.0) & (am[:, None, :] > 0)).any(axis=2)] = 0.0
+    wgt = z < st.full_scale - 0.5
+    near = np.flatnonzero((d2 <= (R + 4.0 * float(sig.max())) ** 2).any(axis=0))
+    if near.size:
+        e2 = (Xa[:, :, None] - allp[near, 0]) ** 2 + (Ya[:, :, None] - allp[near, 1]) ** 2  # (k, P, m)
+        am = np.where(np.isfinite(d2[:, near]), amp[near], 0.0)  # (k, m): not the spot itself
+        z -= (np.exp(e2 * (-0.5 / (sig[near] * sig[near]))) * am[:, None, :]).sum(axis=2)
+        wgt &= ~((e2 < 4.0) & (am[:, None, :] > 0)).any(axis=2)
     # the gate: a surround with a step (the lit sectors) or any other structure well above the noise
-    dx = ox[None] - u[:, None]
-    dy = oy[None] - v[:, None]
-    ring = (dx * dx + dy * dy >= 3.5 * 3.5) & (wgt > 0)
+    ring = wgt & _ring_mask(ox, oy)
     nr = ring.sum(axis=1)
     zs = np.sort(np.where(ring, z, np.inf), axis=1)
     ik = np.arange(k)
-    lo, hi = zs[ik, (0.1 * nr).astype(int)], zs[ik, (0.9 * nr).astype(int)]
-    lim = max(cfg.sector_contrast * max(st.noise, 0.5), 2.0)
-    go = np.flatnonzero((nr >= 24) & (hi - lo > lim))
-    if not go.size:
-        return
+    go = (nr >= 24) & (zs[ik, (0.9 * nr).astype(int)] - zs[ik, (0.1 * nr).astype(int)] >
+                       max(cfg.sector_contrast * max(st.noise, 0.5), 2.0))
+    if not go.all():
+        if not go.any():
+            return
+        go = np.flatnonzero(go)
+    else:
+        go = slice(None)
+    wgt = wgt.astype(np.float64)
     z, wgt, u, v, A, s, cx, cy = z[go], wgt[go], u[go], v[go], A[go], s[go], cx[go], cy[go]
     u0, v0 = u.copy(), v.copy()
-    k = len(go)
+    k = len(u)
     K = int(cfg.sector_harmonics)
     free = bool(cfg.sector_free_vertex)
     nb = 3 + 2 * K  # offset, plane, K cosines, K sines
@@ -912,8 +918,9 @@ def _sector_refit(gray, rows, st: FrameStats, cfg: DetectConfig, W: int, H: int)
         else:
             a, b = u, v
     good = ((u - u0) ** 2 + (v - v0) ** 2 <= 1.0) & np.isfinite(u) & np.isfinite(v)
+    cand = np.asarray(cand)[go]
     for q in np.flatnonzero(good).tolist():
-        r = rows[cand[go[q]]]
+        r = rows[cand[q]]
         r[0], r[1] = float(cx[q] + u[q]), float(cy[q] + v[q])
 
 
