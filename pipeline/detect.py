@@ -111,6 +111,7 @@ class DetectConfig:
     sector_iterations: int = 2
     sector_min_separation: float = 5.5
     sector_free_vertex: bool = True
+    sector_vertex_tol: float = 0.25
 
 
 @dataclass
@@ -861,8 +862,8 @@ def _sector_refit(gray, rows, st: FrameStats, cfg: DetectConfig, W: int, H: int)
     a, b = u, v  # the sectors' common vertex: starts at the spot
     n_it = max(int(cfg.sector_iterations), 1)
     dgi = np.arange(npar) * (npar + 1)
-    for it in range(n_it):
-        last = it == n_it - 1
+    for it in range(n_it + 1):
+        last = it >= n_it - 1
         dx = ox - u[:, None]
         dy = oy - v[:, None]
         r2 = dx * dx + dy * dy
@@ -904,7 +905,9 @@ def _sector_refit(gray, rows, st: FrameStats, cfg: DetectConfig, W: int, H: int)
             return
         u = u + np.minimum(np.maximum(step[:, 1], -0.5), 0.5)
         v = v + np.minimum(np.maximum(step[:, 2], -0.5), 0.5)
-        if last:
+        # one more step when the vertex is still moving (a face's corner off the emitter)
+        if last and (it == n_it or not free or not it
+                     or float(np.abs(step[:, 4 + nb:6 + nb]).max()) < cfg.sector_vertex_tol):
             break
         A = np.maximum(A + step[:, 0], 1e-6)
         s = np.minimum(np.maximum(s + step[:, 3], 0.4), 4.0)
