@@ -30,6 +30,12 @@ How it works (full-frame search on 1024x1024 in a few milliseconds of Python):
    edge, which are steps) is refitted with its neighbours plus one more Gaussian (Levenberg-Marquardt);
    the extra spot stays only if it explains the pixels far better.  Each spot of a split gets its own
    colour.  Closer than ~2 px (1.5 PSF sigmas) a pair is one spot to within the noise and stays one.
+6. *Lit box corners* (:func:`_sector_refit`): an emitter at a box vertex sits at the apex of the sunlit
+   faces, a step through the spot that the plane cannot represent, so the plane fit pulls the centroid
+   into the body (~0.01 px per DN of a 90 degree face).  Fitted spots whose surround (3.5-6 px) shows
+   structure above the noise, with no other spot within 5.5 px, are refitted over a 6 px disk with the
+   Gaussian, the plane and 3 angular harmonics about the faces' common vertex (fitted too: a corner a
+   pixel or two off the emitter).  Spots on a dark surround keep the plane fit.
 
 When tracking, :func:`detect` takes ``windows`` (boxes around predicted positions, see
 :func:`windows_around`), skips steps 1-2 and takes the threshold from the windows' border pixels.  The
@@ -79,6 +85,11 @@ class DetectConfig:
         suspected of hiding a second spot (a glint on top of an emitter) and refitted with one more Gaussian.
     split_radius: pixels around a suspect spot that the split fit uses.
     split_max_extra: at most this many spots are split off one suspect.
+    sector_radius: disk (px) of the lit-corner refit (0: off); sector_harmonics: angular harmonics of
+        its background; sector_contrast: the surround's 10-90 % spread, in noise units, that calls for
+        it; sector_iterations: its Gauss-Newton steps (one more while a vertex moves more than
+        sector_vertex_tol px); sector_min_separation: spots closer to another keep the plane fit;
+        sector_free_vertex: fit the faces' vertex (else it is the spot's centre).
     """
 
     k_sigma: float = 6.0
