@@ -844,12 +844,13 @@ def _sector_refit(gray, rows, st: FrameStats, cfg: DetectConfig, W: int, H: int)
         z -= (np.exp(e2 * (-0.5 / (sig[near] * sig[near]))) * am[:, None, :]).sum(axis=2)
         wgt &= ~((e2 < 4.0) & (am[:, None, :] > 0)).any(axis=2)
     # the gate: a surround with a step (the lit sectors) or any other structure well above the noise
+    dn = st.full_scale / 255.0  # floors in 8-bit DN
     ring = wgt & _ring_mask(ox, oy)
     nr = ring.sum(axis=1)
     zs = np.sort(np.where(ring, z, np.inf), axis=1)
     ik = np.arange(k)
     go = (nr >= 24) & (zs[ik, (0.9 * nr).astype(int)] - zs[ik, (0.1 * nr).astype(int)] >
-                       max(cfg.sector_contrast * max(st.noise, 0.5), 2.0))
+                       max(cfg.sector_contrast * max(st.noise, dn / 2), 2 * dn))
     if not go.all():
         if not go.any():
             return
