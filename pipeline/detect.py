@@ -123,6 +123,7 @@ class DetectConfig:
     sector_min_separation: float = 5.5
     sector_free_vertex: bool = True
     sector_vertex_tol: float = 0.25
+    window_sector_iterations: int = 1
 
 
 @dataclass
@@ -338,7 +339,8 @@ def detect(image: np.ndarray, windows=None, config: DetectConfig | None = None,
         if cfg.split_max_extra > 0 and cfg.split_rms > 0:
             _split_merged(gray, rgb, rows, st, cfg, W, H)
         if cfg.sector_radius > 0:
-            _sector_refit(gray, rows, st, cfg, W, H)
+            _sector_refit(gray, rows, st, cfg, W, H,
+                          cfg.sector_iterations if windows is None else cfg.window_sector_iterations)
     blobs = _to_blobs(rows, rgb is not None)
     if len(blobs) > 1:
         blobs = _dedupe(blobs)
@@ -795,7 +797,7 @@ def _ring_mask(ox, oy, r0: float = 3.5):
     return _RINGS[key]
 
 
-def _sector_refit(gray, rows, st: FrameStats, cfg: DetectConfig, W: int, H: int) -> None:
+def _sector_refit(gray, rows, st: FrameStats, cfg: DetectConfig, W: int, H: int, iterations: int | None = None) -> None:
     """Final positions of spots on the corner of a sunlit body.  An emitter at a box vertex sits at the
     apex of the lit faces: the background around it is a set of sectors with their vertex at the spot
     (constant along rays from it), a step through the spot that the fit's plane cannot represent, so
@@ -872,7 +874,7 @@ def _sector_refit(gray, rows, st: FrameStats, cfg: DetectConfig, W: int, H: int)
     J[:, :, 6] = oy
     bg = np.zeros((k, nb))
     a, b = u, v  # the sectors' common vertex: starts at the spot
-    n_it = max(int(cfg.sector_iterations), 1)
+    n_it = max(int(cfg.sector_iterations if iterations is None else iterations), 1)
     dgi = np.arange(npar) * (npar + 1)
     for it in range(n_it + 1):
         last = it >= n_it - 1
