@@ -88,7 +88,9 @@ class DetectConfig:
     sector_radius: disk (px) of the lit-corner refit (0: off); sector_harmonics: angular harmonics of
         its background; sector_contrast: the surround's 10-90 % spread, in noise units, that calls for
         it; sector_iterations: its Gauss-Newton steps (one more while a vertex moves more than
-        sector_vertex_tol px); sector_min_separation: spots closer to another keep the plane fit;
+        sector_vertex_tol px); window_sector_iterations: the same when tracking (1: one step from the
+        converged plane fit, the vertex at the spot); sector_min_separation: spots closer to another
+        keep the plane fit;
         sector_free_vertex: fit the faces' vertex (else it is the spot's centre).
     """
 
