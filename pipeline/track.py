@@ -264,17 +264,17 @@ class Tracker:
         """Few, nearly coplanar emitters seen small have two poses that fit about equally (the planar
         flip), and the P3P candidate chosen by one extra emitter may sit in either.  When the pose is
         more than ``basin_min_deg`` from the prediction, refine from the prediction too and keep the
-        better fit (``basin_ratio`` 1: the lower reprojection cost of the two local minima)."""
-        from .solve import _gauss_newton_np, _gn_cost
+        better fit (``basin_ratio`` 1: the lower reprojection cost of the two local minima).  The
+        vectorised Gauss-Newton, not the solver's per-point reference: this runs on many far frames."""
+        from .solve import GN_MAX_ITER
 
         Rp = np.asarray(prior[0], float)
         ang = np.degrees(np.arccos(np.clip((np.trace(Rp.T @ R) - 1) / 2, -1, 1)))
         if ang < self.cfg.basin_min_deg:  # already in the predicted basin
             return R, t
         P = self._P[m]
-        c1 = _gn_cost(P, b, R, t)
-        R2, t2 = _gauss_newton_np(P, b, np.asarray(prior[0], float), np.asarray(prior[1], float))
-        c2 = _gn_cost(P, b, R2, t2)
+        c1 = _bearing_cost(P, b, R, t)
+        R2, t2, c2 = _gn_bearing(P, b, Rp, np.asarray(prior[1], float), iters=GN_MAX_ITER)
         if np.isfinite(c2) and c2 <= self.cfg.basin_ratio * c1:
             return R2, t2
         return R, t
