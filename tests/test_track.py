@@ -135,8 +135,8 @@ def test_centroids_within_a_tenth_of_a_pixel(runs, name):
     assert len(err) > 50 and np.median(err) <= 0.1
 
 
-def _errors(src, out, prefix="", reduce=np.median):
-    """Over the frames with a pose: ``reduce`` of (rotation error deg, translation error / range) for ours
+def _errors(src, out, prefix=""):
+    """Over the frames with a pose: the median (rotation error deg, translation error / range) for ours
     (``prefix`` "frame_": each frame's own fit, before the smoother), AP3P and LM from the truth."""
     seq, truth, rows, det = load_run(src, out)
     T = seq.target
@@ -153,31 +153,22 @@ def _errors(src, out, prefix="", reduce=np.median):
         lm.append(pose_errors(cv2.Rodrigues(rv)[0], tv.ravel(), Rg, tg))
         ours.append((float(r[prefix + "rot_err_deg"]), float(r[prefix + "trans_err_rel"])))
         ap3p.append((float(r["ap3p_rot_err_deg"]), float(r["ap3p_trans_err_rel"])))
-    return (reduce(np.array(ours), axis=0), reduce(np.array(ap3p), axis=0),
-            reduce(np.array(lm), axis=0), len(ours))
-
-
-def _rms(a, axis=0):
-    return np.sqrt(np.mean(a ** 2, axis=axis))
+    return (np.median(np.array(ours), axis=0), np.median(np.array(ap3p), axis=0),
+            np.median(np.array(lm), axis=0), len(ours))
 
 
 @pytest.mark.parametrize("name", ["3u_tumble", "1u_tumble_stars"])
 def test_pose_as_good_as_the_detections_allow(runs, name):
-    """Tumbles at 3-4 m.  Each frame's own fit is the maximum-likelihood pose (within 1.1 x LM from the
-    truth, median).  The smoother then lowers the rotation error further.  The translation error here
-    is mostly the detections' bias: the sunlit body beside each vertex pulls its centroid about 0.01 px
-    inwards, and the target looks 0.2 % farther than it is.  Smoothing takes out the noise around
-    that bias. The RMS error falls, but the median may rise a little, because noise had pulled some
-    frames towards zero.  So the smoothed translation is held to the RMS bar."""
+    """Tumbles at 3-4 m. Each frame's own fit is the maximum-likelihood pose: within 1.1 x the median of
+    LM started at the truth. The smoother's poses are within that bar too (they fall well below it),
+    and every figure is below AP3P's on the same points."""
     mine, ap3p, lm, n = _errors(*runs[name], prefix="frame_")
     assert n >= 20
     assert np.all(mine <= 1.1 * lm), (mine, lm)
     assert np.all(mine <= ap3p), (mine, ap3p)
     ours, ap3p, lm, n = _errors(*runs[name])
-    assert ours[0] <= 1.1 * lm[0] and np.all(ours <= ap3p), (ours, lm, ap3p)
-    ours_rms, _, lm_rms, _ = _errors(*runs[name], reduce=_rms)
-    frame_rms = _errors(*runs[name], prefix="frame_", reduce=_rms)[0]
-    assert ours_rms[1] <= 1.1 * lm_rms[1] and ours_rms[1] <= frame_rms[1], (ours_rms, lm_rms, frame_rms)
+    assert np.all(ours <= 1.1 * lm), (ours, lm)
+    assert np.all(ours <= ap3p), (ours, ap3p)
 
 
 @pytest.mark.parametrize("name", ["3u_approach", "1u_approach_stars"])
