@@ -539,12 +539,22 @@ def _identity_conflict(bo1: np.ndarray, bo2: np.ndarray, xy: np.ndarray, same: f
     return False
 
 
+def _pose_of_labels(target, bearings, bo):
+    """estimate_pose with the Gauss-Newton finish from the bearings of the blobs ``bo`` names (one entry
+    per emitter, -1: not seen): ``(R, t)``, or None when it finds no pose."""
+    from .solve import estimate_pose
+
+    m = bo >= 0
+    b = np.full((len(bo), 3), np.nan)
+    b[m] = bearings[bo[m]]
+    pr = estimate_pose(b, target, gauss_newton=True)
+    return (np.asarray(pr.R), np.asarray(pr.t)) if bool(pr.ok) else None
+
+
 def _refine_candidates(target, camera, xy_all, bearings, comp, cands, cfg, frame_index):
     """Refine each candidate labelling (pose from its labels with the Gauss-Newton finish), then count again
     the emitters it explains within ``refine_gate_px``: a P3P pose from three noisy blobs extrapolates
     poorly to the others, the refined one does not."""
-    from .solve import estimate_pose
-
     N = len(target)
     f = 0.5 * (camera.fx + camera.fy)
     g2 = (cfg.refine_gate_px / f) ** 2
@@ -555,13 +565,11 @@ def _refine_candidates(target, camera, xy_all, bearings, comp, cands, cfg, frame
         m = bo >= 0
         if m.sum() < 3:
             continue
-        b = np.full((N, 3), np.nan)
-        b[m] = bearings[bo[m]]
         if m.sum() >= 4:
-            pr = estimate_pose(b, target, gauss_newton=True)
-            if not bool(pr.ok):
+            pose = _pose_of_labels(target, bearings, bo)
+            if pose is None:
                 continue
-            R, t = np.asarray(pr.R), np.asarray(pr.t)
+            R, t = pose
         else:
             R, t = c["R"], c["t"]
         for _ in range(2):  # re-associate at the refined pose (may pick up emitters), refine once more
@@ -579,12 +587,10 @@ def _refine_candidates(target, camera, xy_all, bearings, comp, cands, cfg, frame
             m = bo >= 0
             if m.sum() < 4:
                 break
-            b = np.full((N, 3), np.nan)
-            b[m] = bearings[bo[m]]
-            pr = estimate_pose(b, target, gauss_newton=True)
-            if not bool(pr.ok):
+            pose = _pose_of_labels(target, bearings, bo)
+            if pose is None:
                 break
-            R, t = np.asarray(pr.R), np.asarray(pr.t)
+            R, t = pose
         m = bo >= 0
         if m.sum() < 3:
             continue
@@ -605,12 +611,10 @@ def _refine_candidates(target, camera, xy_all, bearings, comp, cands, cfg, frame
             bo = bo.copy()
             bo[np.flatnonzero(m)[int(np.argmax(e2))]] = -1
             m = bo >= 0
-            b = np.full((N, 3), np.nan)
-            b[m] = bearings[bo[m]]
-            pr = estimate_pose(b, target, gauss_newton=True)
-            if not bool(pr.ok):
+            pose = _pose_of_labels(target, bearings, bo)
+            if pose is None:
                 break
-            R, t = np.asarray(pr.R), np.asarray(pr.t)
+            R, t = pose
         if not fits:
             continue
         vis = expected_visible(target, R, t, None, frame_index, -cfg.cone_margin_deg)
