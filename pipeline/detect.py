@@ -421,7 +421,7 @@ def _window_stats(gray, boxes, cfg) -> FrameStats:
     if len(boxes) == 0:
         return FrameStats(0.0, 0.0, cfg.min_contrast * fs, fs)
     ring = []
-    for x0, y0, x1, y1 in boxes:
+    for x0, y0, x1, y1 in boxes.tolist():
         w = gray[y0:y1, x0:x1]
         ring.append(w[0]), ring.append(w[-1]), ring.append(w[:, 0]), ring.append(w[:, -1])
     r = np.concatenate(ring)
@@ -630,14 +630,15 @@ def _measure_spots(resid, wf, rgb, bgimg, todo, x0, y0, x1, y1, R, inv2, st, cfg
         cm = c.max(axis=1, keepdims=True)
         cols = np.where(cm > 0, c / np.where(cm > 0, cm, 1.0), 1.0)
     out = []
-    for q in range(n):
-        if not keep[q]:
+    # (Python scalars: the same values, without a NumPy scalar per field)
+    fs = st.full_scale
+    for q, (kq, mxq, myq, fq, pq, aq, eq, wq) in enumerate(zip(
+            keep.tolist(), mx.tolist(), my.tolist(), flux.tolist(), resid[Y0, X0].tolist(), area.tolist(),
+            elong.tolist(), wf[Y0, X0].tolist())):
+        if not kq:
             out.append(None)
             continue
-        yy, xx = int(Y0[q]), int(X0[q])
-        out.append([x0 + float(mx[q]), y0 + float(my[q]), float(flux[q]), float(resid[yy, xx]), int(area[q]),
-                    float(elong[q]), float(wf[yy, xx]) >= st.full_scale, None if cols is None else cols[q],
-                    "pending"])
+        out.append([x0 + mxq, y0 + myq, fq, pq, aq, eq, wq >= fs, None if cols is None else cols[q], "pending"])
     return out
 
 
@@ -645,14 +646,20 @@ def _refine(wf, rows, x0, y0, cfg):
     """Final positions: a joint Gaussian + plane fit on the raw pixels, per group of spots closer than
     ``group_distance`` (a lone spot is a group of one).  Saturated spots keep the windowed centroid
     (a clipped top is not a Gaussian)."""
-    uv = np.array([[r[0] - x0, r[1] - y0] for r in rows])
+    pts = [(r[0] - x0, r[1] - y0) for r in rows]
+    uv = np.array(pts)
     n = len(rows)
-    if n > 1:
+    if 1 < n <= 8:  # a few spots (tracking): the neighbour lists in plain Python, the same distances
+        gd = cfg.group_distance
+        nbrs = [[j for j, (xj, yj) in enumerate(pts)
+                 if j != i and math.sqrt((xi - xj) * (xi - xj) + (yi - yj) * (yi - yj)) < gd]
+                for i, (xi, yi) in enumerate(pts)]
+    elif n > 1:
         dd = np.linalg.norm(uv[:, None] - uv[None], axis=-1)
         np.fill_diagonal(dd, np.inf)
-        close = dd < cfg.group_distance
+        nbrs = [np.flatnonzero(c).tolist() for c in dd < cfg.group_distance]
     else:
-        close = np.zeros((1, 1), bool)
+        nbrs = [[]]
     seen: set = set()
     for i in range(n):
         if i in seen:
@@ -664,7 +671,7 @@ def _refine(wf, rows, x0, y0, cfg):
                 continue
             seen.add(q)
             grp.append(q)
-            todo.extend(np.flatnonzero(close[q]).tolist())
+            todo.extend(nbrs[q])
         if any(rows[q][8] != "pending" for q in grp):
             continue
         if any(rows[q][6] for q in grp) or len(grp) > 4:
@@ -777,15 +784,19 @@ def _batch_fit(gray, rows, cfg, W, H, iters: int = 3, margin: float = 0.0):
         # (a widened fit is no model to judge a second peak by: the split pass fits and judges it)
         peak2[bad] = wide[bad] | _peaked_batch(gray, W, H, (cx + ox[imax])[bad], (cy + oy[imax])[bad], (cx + u)[bad],
                                    (cy + v)[bad], A[bad], s[bad], margin=margin)
-    for q, n in enumerate(idx):
-        nu, nv = cx[q] + u[q], cy[q] + v[q]
-        if np.isfinite(nu) and np.isfinite(nv) and abs(nu - rows[n][0]) <= 1.5 and abs(nv - rows[n][1]) <= 1.5:
-            rows[n][0], rows[n][1] = float(nu), float(nv)
-        rows[n][8] = "fit"
+    # (the write-back in Python scalars: the same arithmetic, without a NumPy scalar per operation)
+    wrel = 2 * cfg.split_rms
+    for n, cq, dq, uq, vq, rq, aq, sq, wq, pxq, pyq, pq in zip(
+            idx, cx.tolist(), cy.tolist(), u.tolist(), v.tolist(), rel.tolist(), A.tolist(), s.tolist(),
+            wide.tolist(), ox[imax].tolist(), oy[imax].tolist(), peak2.tolist()):
+        row = rows[n]
+        nu, nv = cq + uq, dq + vq
+        if math.isfinite(nu) and math.isfinite(nv) and abs(nu - row[0]) <= 1.5 and abs(nv - row[1]) <= 1.5:
+            row[0], row[1] = nu, nv
+        row[8] = "fit"
         # a widened fit counts as a poor one (field 9 is what the split pass looks at)
-        _set_rms(rows[n], float(max(rel[q], 2 * cfg.split_rms if wide[q] else 0.0)), float(rel[q] * A[q]))
-        rows[n].extend([float(A[q]), float(s[q]), float(cx[q] + ox[imax[q]]), float(cy[q] + oy[imax[q]]),
-                        bool(peak2[q])])
+        _set_rms(row, max(rq, wrel if wq else 0.0), rq * aq)
+        row.extend([aq, sq, cq + pxq, dq + pyq, pq])
 
 
 _RINGS: dict = {}
@@ -797,6 +808,60 @@ def _ring_mask(ox, oy, r0: float = 3.5):
     if key not in _RINGS:
         _RINGS[key] = ox * ox + oy * oy >= r0 * r0
     return _RINGS[key]
+
+
+def _ring_index(ox, oy, r0: float = 3.5):
+    """Indices of the stencil pixels at least ``r0`` from its centre (cached by stencil size)."""
+    key = ("i", ox.size, r0)
+    if key not in _RINGS:
+        _RINGS[key] = np.flatnonzero(_ring_mask(ox, oy, r0))
+    return _RINGS[key]
+
+
+_SECTOR_J: dict = {}
+
+
+def _sector_step(z, wgt, u, v, A, s, ox, oy, K: int):
+    """One Gauss-Newton step of :func:`_sector_refit`'s model from the plane fit (harmonic coefficients
+    zero, the sectors' vertex at the spot, so the vertex parameters drop out): the same step as the first
+    iteration of its loop, with the Jacobian laid out parameter-major (k, npar, P) and the 0/1 weights
+    applied once.  Returns the position steps (du, dv), clipped to 0.5 px, or None."""
+    k, P = z.shape
+    npar = 7 + 2 * K
+    key = (P, K)
+    if key not in _SECTOR_J:
+        _SECTOR_J[key] = (np.eye(npar) * 1e-6, np.stack([np.ones(P), ox, oy]))
+    eps, const = _SECTOR_J[key]
+    J = np.empty((k, npar, P))
+    J[:, 4:7] = const
+    dx = ox - u[:, None]
+    dy = oy - v[:, None]
+    r2 = dx * dx + dy * dy
+    inv = 1.0 / np.sqrt(np.maximum(r2, 0.0625))
+    inv[r2 <= 0.0625] = 0.0  # the vertex pixel has no angle
+    # cos, sin of h theta as the powers of exp(i theta) (the angle-addition recurrence, in complex)
+    E = np.empty((k, K, P), complex)
+    np.multiply(dx, inv, out=E.real[:, 0])
+    np.multiply(dy, inv, out=E.imag[:, 0])
+    for h in range(1, K):
+        np.multiply(E[:, h - 1], E[:, 0], out=E[:, h])
+    J[:, 7:7 + K] = E.real
+    J[:, 7 + K:] = E.imag
+    s2 = (s * s)[:, None]
+    g = np.exp(r2 * (-0.5 / s2), out=J[:, 0])
+    Ag = g * A[:, None]
+    q = Ag / s2
+    np.multiply(q, dx, out=J[:, 1])
+    np.multiply(q, dy, out=J[:, 2])
+    np.multiply(q * r2, 1.0 / s[:, None], out=J[:, 3])
+    J *= wgt[:, None, :]
+    JtJ = J @ J.transpose(0, 2, 1)  # (the weights are 0 or 1)
+    JtJ += eps
+    try:
+        step = np.linalg.solve(JtJ, J @ (z - Ag)[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        return None
+    return np.minimum(np.maximum(step[:, 1], -0.5), 0.5), np.minimum(np.maximum(step[:, 2], -0.5), 0.5)
 
 
 def _sector_refit(gray, rows, st: FrameStats, cfg: DetectConfig, W: int, H: int, iterations: int | None = None) -> None:
@@ -814,44 +879,55 @@ def _sector_refit(gray, rows, st: FrameStats, cfg: DetectConfig, W: int, H: int,
     cand = [n for n, r in enumerate(rows) if r[8] == "fit" and not r[6]]
     if not cand:
         return
-    allp = np.array([r[:2] for r in rows], float)
-    pc = allp[cand]
     R, ox, oy, oxi, oyi = _stencil(cfg.sector_radius)
-    d2 = (pc[:, None, 0] - allp[None, :, 0]) ** 2 + (pc[:, None, 1] - allp[None, :, 1]) ** 2  # (k, N)
-    d2[np.arange(len(cand)), cand] = np.inf
-    c = np.rint(pc)
-    # spots closer together than sector_min_separation: the lit faces between them end within the disk,
-    # so the surround is no set of sectors from either spot (a far target's box is a blob): plane fit kept
-    ok = ((d2.min(axis=1) >= cfg.sector_min_separation ** 2) & (c[:, 0] >= R) & (c[:, 1] >= R)
-          & (c[:, 0] < W - R) & (c[:, 1] < H - R))  # (NaN positions fail every comparison)
-    if not ok.all():
-        if not ok.any():
-            return
-        sel = np.flatnonzero(ok)
-        cand = [cand[q] for q in sel]
-        pc, d2, c = pc[sel], d2[sel], c[sel]
+    # (a handful of spots: the pairwise tests in plain Python, cheaper than a dozen tiny array calls)
+    pts = [(float(r[0]), float(r[1])) for r in rows]
+    if not all(math.isfinite(x) and math.isfinite(y) for x, y in pts):
+        return  # (a NaN position makes every distance test fail)
+    sep2 = cfg.sector_min_separation ** 2
+    keep, d2s = [], []
+    for n in cand:
+        x, y = pts[n]
+        d2n = [(x - px) ** 2 + (y - py) ** 2 if m != n else math.inf for m, (px, py) in enumerate(pts)]
+        # spots closer together than sector_min_separation: the lit faces between them end within the
+        # disk, so the surround is no set of sectors from either spot (a far target's box is a blob):
+        # plane fit kept
+        if min(d2n) >= sep2 and R <= round(x) < W - R and R <= round(y) < H - R:
+            keep.append(n)
+            d2s.append(d2n)
+    if not keep:
+        return
+    cand = keep
     k = len(cand)
+    pc = np.array([pts[n] for n in cand])
+    c = np.rint(pc)
     cx, cy = c[:, 0].astype(int), c[:, 1].astype(int)
-    Xa, Ya = cx[:, None] + oxi, cy[:, None] + oyi
-    z = np.asarray(gray[Ya, Xa], dtype=np.float64)  # (k, P)
+    if isinstance(gray, np.ndarray) and gray.ndim == 2 and gray.flags.c_contiguous:
+        z = gray.ravel().take((cy * W + cx)[:, None] + (oyi * W + oxi)).astype(np.float64)  # (k, P)
+    else:
+        z = np.asarray(gray[cy[:, None] + oyi, cx[:, None] + oxi], dtype=np.float64)
     u, v = pc[:, 0] - cx, pc[:, 1] - cy
-    amp = np.array([float(r[11]) if len(r) > 12 else max(float(r[3]), 1e-6) for r in rows])
+    amp = [float(r[11]) if len(r) > 12 else max(float(r[3]), 1e-6) for r in rows]
     sig = np.array([float(r[12]) if len(r) > 12 else float(cfg.psf_sigma) for r in rows])
-    A = amp[cand]
+    A = np.array([amp[n] for n in cand])
     s = np.minimum(np.maximum(sig[cand], 0.6), 2.5)
     # every other spot's light is subtracted; pixels within 2 px of another spot's centre are left out
     wgt = z < st.full_scale - 0.5
-    near = np.flatnonzero((d2 <= (R + 4.0 * float(sig.max())) ** 2).any(axis=0))
-    if near.size:
-        e2 = (Xa[:, :, None] - allp[near, 0]) ** 2 + (Ya[:, :, None] - allp[near, 1]) ** 2  # (k, P, m)
-        am = np.where(np.isfinite(d2[:, near]), amp[near], 0.0)  # (k, m): not the spot itself
+    reach2 = (R + 4.0 * float(sig.max())) ** 2
+    near = [m for m in range(len(rows)) if any(d[m] <= reach2 for d in d2s)]
+    if near:
+        Xa, Ya = cx[:, None] + oxi, cy[:, None] + oyi
+        allp = np.array([pts[m] for m in near])
+        e2 = (Xa[:, :, None] - allp[:, 0]) ** 2 + (Ya[:, :, None] - allp[:, 1]) ** 2  # (k, P, m)
+        am = np.array([[0.0 if m == n else amp[m] for m in near] for n in cand])  # (k, m): not the spot itself
         z -= (np.exp(e2 * (-0.5 / (sig[near] * sig[near]))) * am[:, None, :]).sum(axis=2)
         wgt &= ~((e2 < 4.0) & (am[:, None, :] > 0)).any(axis=2)
     # the gate: a surround with a step (the lit sectors) or any other structure well above the noise
     dn = st.full_scale / 255.0  # floors in 8-bit DN
-    ring = wgt & _ring_mask(ox, oy)
+    ri = _ring_index(ox, oy)  # only the ring's pixels are sorted (the rest would sort as inf anyway)
+    ring = wgt[:, ri]
     nr = ring.sum(axis=1)
-    zs = np.sort(np.where(ring, z, np.inf), axis=1)
+    zs = np.sort(np.where(ring, z[:, ri], np.inf), axis=1)
     ik = np.arange(k)
     go = (nr >= 24) & (zs[ik, (0.9 * nr).astype(int)] - zs[ik, (0.1 * nr).astype(int)] >
                        max(cfg.sector_contrast * max(st.noise, dn / 2), 2 * dn))
@@ -861,11 +937,24 @@ def _sector_refit(gray, rows, st: FrameStats, cfg: DetectConfig, W: int, H: int,
         go = np.flatnonzero(go)
     else:
         go = slice(None)
+    n_it = max(int(cfg.sector_iterations if iterations is None else iterations), 1)
+    K = int(cfg.sector_harmonics)
+    if n_it == 1:  # tracking: one step from the plane fit, the vertex at the spot
+        z, wgt, u, v, A, s, cx, cy = z[go], wgt[go], u[go], v[go], A[go], s[go], cx[go], cy[go]
+        uv = _sector_step(z, wgt, u, v, A, s, ox, oy, K)
+        if uv is None:
+            return
+        du, dv = uv
+        good = (du * du + dv * dv <= 1.0) & np.isfinite(du) & np.isfinite(dv)
+        cand = np.asarray(cand)[go]
+        for q in np.flatnonzero(good).tolist():
+            r = rows[cand[q]]
+            r[0], r[1] = float(cx[q] + (u[q] + du[q])), float(cy[q] + (v[q] + dv[q]))
+        return
     wgt = wgt.astype(np.float64)
     z, wgt, u, v, A, s, cx, cy = z[go], wgt[go], u[go], v[go], A[go], s[go], cx[go], cy[go]
     u0, v0 = u.copy(), v.copy()
     k = len(u)
-    K = int(cfg.sector_harmonics)
     free = bool(cfg.sector_free_vertex)
     nb = 3 + 2 * K  # offset, plane, K cosines, K sines
     npar = 4 + nb + (2 if free else 0)
@@ -876,7 +965,6 @@ def _sector_refit(gray, rows, st: FrameStats, cfg: DetectConfig, W: int, H: int,
     J[:, :, 6] = oy
     bg = np.zeros((k, nb))
     a, b = u, v  # the sectors' common vertex: starts at the spot
-    n_it = max(int(cfg.sector_iterations if iterations is None else iterations), 1)
     dgi = np.arange(npar) * (npar + 1)
     for it in range(n_it + 1):
         last = it >= n_it - 1
