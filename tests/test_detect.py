@@ -268,3 +268,34 @@ def test_dark_surround_keeps_the_plane_fit():
     """Emitters with nothing lit around them are measured as before: no bias, no extra noise."""
     rad = _lit_quad(12, 0.0, seed=3)
     assert abs(np.mean(rad)) < 0.002 and np.std(rad) < 0.008
+
+
+def test_tracking_sector_step_equals_dense_least_squares():
+    """The tracking path's one lit-corner step (pipeline.detect._sector_step: vertex at the spot, harmonic
+    coefficients zero) is the Gauss-Newton step of the Gaussian + plane + angular-harmonics model, here
+    solved independently by dense least squares on the masked design matrix built from atan2."""
+    from pipeline.detect import _sector_step, _stencil
+
+    rng = np.random.default_rng(7)
+    R, ox, oy, _, _ = _stencil(6.0)
+    k, K = 5, 3
+    u, v = rng.uniform(-0.5, 0.5, k), rng.uniform(-0.5, 0.5, k)
+    A, s = rng.uniform(50, 200, k), rng.uniform(0.8, 1.6, k)
+    th = np.arctan2(oy - v[:, None], ox - u[:, None])
+    # a lit quadrant around a spot, a little off its fitted position, plus noise
+    z = (A[:, None] * np.exp(-((ox - u[:, None] - 0.1) ** 2 + (oy - v[:, None]) ** 2) / (2 * s[:, None] ** 2))
+         + 40.0 * ((th > 0) & (th < np.pi / 2)) + rng.normal(0, 1.0, (k, ox.size)))
+    wgt = rng.random((k, ox.size)) > 0.05
+    du, dv = _sector_step(z, wgt, u, v, A, s, ox, oy, K)
+    for q in range(k):
+        dx, dy = ox - u[q], oy - v[q]
+        r2 = dx * dx + dy * dy
+        g = np.exp(-r2 / (2 * s[q] ** 2))
+        hk = np.arange(1, K + 1)[:, None]
+        ang = np.where(r2 > 0.0625, 1.0, 0.0)
+        cols = [g, A[q] * g * dx / s[q] ** 2, A[q] * g * dy / s[q] ** 2, A[q] * g * r2 / s[q] ** 3,
+                np.ones_like(ox), ox, oy, *(np.cos(hk * th[q]) * ang), *(np.sin(hk * th[q]) * ang)]
+        M = np.stack(cols, axis=1)[wgt[q]]
+        step = np.linalg.lstsq(M, (z[q] - A[q] * g)[wgt[q]], rcond=None)[0]
+        assert abs(du[q] - np.clip(step[1], -0.5, 0.5)) < 1e-6
+        assert abs(dv[q] - np.clip(step[2], -0.5, 0.5)) < 1e-6
