@@ -421,10 +421,14 @@ def _window_stats(gray, boxes, cfg) -> FrameStats:
     if len(boxes) == 0:
         return FrameStats(0.0, 0.0, cfg.min_contrast * fs, fs)
     ring = []
+    # (RGB: the border pixels gathered first, their channel maximum taken once)
+    src = gray.rgb[..., :3] if isinstance(gray, _WindowGray) else gray
     for x0, y0, x1, y1 in boxes.tolist():
-        w = gray[y0:y1, x0:x1]
+        w = src[y0:y1, x0:x1]
         ring.append(w[0]), ring.append(w[-1]), ring.append(w[:, 0]), ring.append(w[:, -1])
     r = np.concatenate(ring)
+    if src is not gray:
+        r = r.max(axis=1)
     if r.dtype in (np.uint8, np.uint16):  # exact medians from a histogram
         hist = np.bincount(r.ravel())
         bg = _hist_median(hist)
@@ -516,7 +520,7 @@ def _detect_window(gray, rgb, box, st: FrameStats, cfg: DetectConfig, W: int, H:
     if py_.size == 0:
         return []
     order = np.argsort(-resid[py_, px_])
-    py_, px_ = py_[order], px_[order]
+    py_, px_ = py_[order].tolist(), px_[order].tolist()
     keep = []
     sep2 = cfg.min_separation ** 2
     for yy, xx in zip(py_, px_):
