@@ -207,6 +207,21 @@ class _WindowGray:
         return np.maximum(g, w[..., 2], out=g)
 
 
+def _pixels(gray, Y, X) -> np.ndarray:
+    """``gray[Y, X]`` as float64 for in-frame integer coordinates (broadcast arrays): one flat ``take``
+    where the frame is contiguous (cheaper than 2-D fancy indexing), the channel maximum of only the
+    pixels read for an RGB :class:`_WindowGray`."""
+    src = gray.rgb if isinstance(gray, _WindowGray) else gray
+    if isinstance(src, np.ndarray) and src.flags.c_contiguous:
+        flat = Y * src.shape[1] + X
+        if src.ndim == 2:
+            return src.ravel().take(flat).astype(np.float64)
+        w = src.reshape(-1, src.shape[2]).take(flat, axis=0)
+        g = np.maximum(w[..., 0], w[..., 1])
+        return np.maximum(g, w[..., 2], out=g).astype(np.float64)
+    return np.asarray(gray[Y, X], dtype=np.float64)
+
+
 def frame_stats(gray: np.ndarray, config: DetectConfig | None = None, step: int = 4) -> FrameStats:
     """Background, noise and threshold of a frame from a sparse subsample (robust: median, MAD)."""
     cfg = config or DetectConfig()
@@ -733,7 +748,7 @@ def _batch_fit(gray, rows, cfg, W, H, iters: int = 3, margin: float = 0.0):
     if not idx:
         return
     cx, cy = cx[inside], cy[inside]
-    z = np.asarray(gray[cy[:, None] + oyi[None], cx[:, None] + oxi[None]], dtype=np.float64)  # (k, P)
+    z = _pixels(gray, cy[:, None] + oyi[None], cx[:, None] + oxi[None])  # (k, P)
     k = len(idx)
     u = np.array([rows[n][0] for n in idx]) - cx  # offsets from the stencil centre
     v = np.array([rows[n][1] for n in idx]) - cy
@@ -906,10 +921,7 @@ def _sector_refit(gray, rows, st: FrameStats, cfg: DetectConfig, W: int, H: int,
     pc = np.array([pts[n] for n in cand])
     c = np.rint(pc)
     cx, cy = c[:, 0].astype(int), c[:, 1].astype(int)
-    if isinstance(gray, np.ndarray) and gray.ndim == 2 and gray.flags.c_contiguous:
-        z = gray.ravel().take((cy * W + cx)[:, None] + (oyi * W + oxi)).astype(np.float64)  # (k, P)
-    else:
-        z = np.asarray(gray[cy[:, None] + oyi, cx[:, None] + oxi], dtype=np.float64)
+    z = _pixels(gray, cy[:, None] + oyi, cx[:, None] + oxi)  # (k, P)
     u, v = pc[:, 0] - cx, pc[:, 1] - cy
     amp = [float(r[11]) if len(r) > 12 else max(float(r[3]), 1e-6) for r in rows]
     sig = np.array([float(r[12]) if len(r) > 12 else float(cfg.psf_sigma) for r in rows])
@@ -1164,7 +1176,7 @@ def _peaked_batch(gray, W: int, H: int, x, y, u, v, A, s, margin: float = 0.0) -
     dy, dx = _WIN9
     Yw = yi[:, None] + dy[None]
     Xw = xi[:, None] + dx[None]  # (m, 81)
-    z = np.asarray(gray[Yw, Xw], dtype=np.float64)
+    z = _pixels(gray, Yw, Xw)
     ex, ey = Xw - u[:, None], Yw - v[:, None]
     part = z - A[:, None] * np.exp((ex * ex + ey * ey) * (-0.5 / (s * s))[:, None])
     jc = np.argmax(part[:, _CLIMB9], axis=1)
