@@ -793,7 +793,7 @@ def _batch_fit(gray, rows, cfg, W, H, iters: int = 3, margin: float = 0.0):
         by += step[:, 6]
         if max(float(np.abs(du).max()), float(np.abs(dv).max())) < 2e-3:
             break
-    rel = np.sqrt(np.mean(res * res, axis=1)) / A  # residual RMS of the last iterate, fraction of the amplitude
+    rel = np.sqrt(np.add.reduce(res * res, axis=1) / res.shape[1]) / A  # residual RMS of the last iterate, fraction of the amplitude (np.mean's sum / count)
     imax = np.argmax(res, axis=1)  # where a second spot would be (fields 11-15 of the row, see _split_merged)
     peak2 = np.zeros(k, bool)
     # a poor fit, or one widened beyond the PSF (two spots fitted as one), may hide a second spot
