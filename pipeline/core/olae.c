@@ -1,5 +1,6 @@
 /* OLAE point-cloud attitude + translation; see olae.h for the method. */
 #include "olae.h"
+#include "sym3.h"
 
 #include <math.h>
 
@@ -29,7 +30,7 @@ static int spans_plane(const double S[9])
  * R = Cayley(g).  Returns |g|^2 (inf if the normal matrix is singular or anything non-finite). */
 static double crp_solve(const double S[9], const double rhs[3], double Rout[9])
 {
-    double g[3], trS, m00, m01, m02, m11, m12, m22, a00, a01, a02, a11, a12, a22, det, trM, gg, inv, gx, gy, gz;
+    double g[3], trS, m00, m01, m02, m11, m12, m22, det, gg, inv, gx, gy, gz;
     trS = S[0] + S[4] + S[8];
     /* H^T H = sum |s|^2 I - s s^T (symmetric: the upper triangle m..) */
     m00 = trS - S[0];
@@ -39,19 +40,8 @@ static double crp_solve(const double S[9], const double rhs[3], double Rout[9])
     m02 = -S[2];
     m12 = -S[5];
     /* closed-form inverse of the symmetric 3x3 normal matrix */
-    a00 = m11 * m22 - m12 * m12;
-    a01 = m02 * m12 - m01 * m22;
-    a02 = m01 * m12 - m02 * m11;
-    a11 = m00 * m22 - m02 * m02;
-    a12 = m01 * m02 - m00 * m12;
-    a22 = m00 * m11 - m01 * m01;
-    det = m00 * a00 + m01 * a01 + m02 * a02;
-    trM = m00 + m11 + m22;
-    if (!(det > OLAE_SINGULAR_TOL * trM * trM * trM) || !isfinite(det)) return INFINITY;
-    inv = 1.0 / det;
-    g[0] = (a00 * rhs[0] + a01 * rhs[1] + a02 * rhs[2]) * inv;
-    g[1] = (a01 * rhs[0] + a11 * rhs[1] + a12 * rhs[2]) * inv;
-    g[2] = (a02 * rhs[0] + a12 * rhs[1] + a22 * rhs[2]) * inv;
+    det = sym3_solve(m00, m01, m02, m11, m12, m22, rhs, OLAE_SINGULAR_TOL, g);
+    if (det == 0.0 || !isfinite(det)) return INFINITY;
     gg = g[0] * g[0] + g[1] * g[1] + g[2] * g[2];
     if (!isfinite(gg)) return INFINITY;
     /* Cayley: (I + G)^-1 (I - G) = ((1 - g.g) I + 2 g g^T - 2 [g]x) / (1 + g.g) */

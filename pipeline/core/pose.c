@@ -5,6 +5,7 @@
 #include <math.h>
 
 #include "olae.h"
+#include "sym3.h"
 
 #define POSE_MIN_NORM 1e-12
 /* Gauss-Newton: a step is kept unless it raises the cost by more than rounding (this relative slack);
@@ -315,8 +316,8 @@ static int newton_step(const refit_frame *restrict F, const double *restrict q, 
     double gw0 = 0, gw1 = 0, gw2 = 0, gT0 = 0, gT1 = 0, gT2 = 0;
     double scc00 = 0, scc01 = 0, scc02 = 0, scc11 = 0, scc12 = 0, scc22 = 0;
     double k00 = 0, k01 = 0, k02 = 0, k10 = 0, k11 = 0, k12 = 0, k20 = 0, k21 = 0, k22 = 0;
-    double Z[9], S00, S01, S02, S11, S12, S22, zg0, zg1, zg2, r0, r1, r2, a00, a01, a02, a11, a12, a22;
-    double det, tr, iv, w0, w1, w2, d0, d1, d2, wc[3], dc[3], Rn[9], g2, ic, gx, gy, gz, Q[9], ty;
+    double Z[9], S00, S01, S02, S11, S12, S22, zg0, zg1, zg2, rw[3], w[3];
+    double w0, w1, w2, d0, d1, d2, wc[3], dc[3], Rn[9], g2, ic, gx, gy, gz, Q[9], ty;
     double y00 = 0, y01 = 0, y02 = 0, y11 = 0, y12 = 0, y22 = 0;
     const double *E = F->E, *a = F->ai;
     int i, r;
@@ -404,22 +405,13 @@ static int newton_step(const refit_frame *restrict F, const double *restrict q, 
         S12 = -y12 - scc12 - (k10 * Z[2] + k11 * Z[5] + k12 * Z[8]);
         S22 = ty - y22 - scc22 - (k20 * Z[2] + k21 * Z[5] + k22 * Z[8]);
     }
-    r0 = -gw0 + (k00 * zg0 + k01 * zg1 + k02 * zg2);
-    r1 = -gw1 + (k10 * zg0 + k11 * zg1 + k12 * zg2);
-    r2 = -gw2 + (k20 * zg0 + k21 * zg1 + k22 * zg2);
-    a00 = S11 * S22 - S12 * S12;
-    a01 = S02 * S12 - S01 * S22;
-    a02 = S01 * S12 - S02 * S11;
-    a11 = S00 * S22 - S02 * S02;
-    a12 = S01 * S02 - S00 * S12;
-    a22 = S00 * S11 - S01 * S01;
-    det = S00 * a00 + S01 * a01 + S02 * a02;
-    tr = S00 + S11 + S22;
-    if (!(det > POSE_NEWTON_SINGULAR_TOL * tr * tr * tr)) return 0;
-    iv = 1.0 / det;
-    w0 = (a00 * r0 + a01 * r1 + a02 * r2) * iv;
-    w1 = (a01 * r0 + a11 * r1 + a12 * r2) * iv;
-    w2 = (a02 * r0 + a12 * r1 + a22 * r2) * iv;
+    rw[0] = -gw0 + (k00 * zg0 + k01 * zg1 + k02 * zg2);
+    rw[1] = -gw1 + (k10 * zg0 + k11 * zg1 + k12 * zg2);
+    rw[2] = -gw2 + (k20 * zg0 + k21 * zg1 + k22 * zg2);
+    if (sym3_solve(S00, S01, S02, S11, S12, S22, rw, POSE_NEWTON_SINGULAR_TOL, w) == 0.0) return 0;
+    w0 = w[0];
+    w1 = w[1];
+    w2 = w[2];
     d0 = -(zg0 + Z[0] * w0 + Z[1] * w1 + Z[2] * w2);
     d1 = -(zg1 + Z[3] * w0 + Z[4] * w1 + Z[5] * w2);
     d2 = -(zg2 + Z[6] * w0 + Z[7] * w1 + Z[8] * w2);
