@@ -108,6 +108,99 @@ fail:
     Py_XDECREF(na);
     return NULL;
 }
+/*
+ * p3p_canonical_lanes(f (M,3,3), a (M,), b (M,), square (M,)): op_p3p_canonical_lanes
+ * (p3p_lanes.h) over the batch in groups of OP_LANES (the last group padded with copies of the
+ * last problem).  Lane geometry: op_orthogonal_geometry_init(a, b), or (a, a) where square.
+ * Returns R (M,4,3,3), t (M,4,3) (NaN in invalid slots), valid (M,4) bool, n (M,) intp,
+ * scalar (M,) bool, all straight from the lane routine (no scalar fall-back: a test binding).
+ */
+#include "p3p_lanes.h"
+
+PyDoc_STRVAR(core_p3p_canonical_lanes_doc,
+"p3p_canonical_lanes(f, a, b, square) -> (R, t, valid, n, scalar)\n\n"
+"f (M,3,3), a, b (M,) float64, square (M,) bool: the tailored P3P in lanes of 4.\n"
+"R (M,4,3,3), t (M,4,3) NaN where not valid (M,4); n (M,) accepted count;\n"
+"scalar (M,): lanes left to the one-problem solver (their other outputs unspecified).");
+
+static PyObject *core_p3p_canonical_lanes(PyObject *self, PyObject *args)
+{
+    PyObject *fo, *ao, *bo, *so;
+    PyArrayObject *fa = NULL, *aa = NULL, *ba = NULL, *sa = NULL;
+    PyArrayObject *Ra = NULL, *ta = NULL, *va = NULL, *na = NULL, *sca = NULL;
+    npy_intp M, dims[4];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOO", &fo, &ao, &bo, &so)) return NULL;
+    fa = (PyArrayObject *)PyArray_FROMANY(fo, NPY_DOUBLE, 3, 3, NPY_ARRAY_IN_ARRAY);
+    aa = fa ? (PyArrayObject *)PyArray_FROMANY(ao, NPY_DOUBLE, 1, 1, NPY_ARRAY_IN_ARRAY) : NULL;
+    ba = aa ? (PyArrayObject *)PyArray_FROMANY(bo, NPY_DOUBLE, 1, 1, NPY_ARRAY_IN_ARRAY) : NULL;
+    sa = ba ? (PyArrayObject *)PyArray_FROMANY(so, NPY_INT, 1, 1, NPY_ARRAY_IN_ARRAY) : NULL;
+    if (!sa) goto fail;
+    M = PyArray_DIM(fa, 0);
+    if (PyArray_DIM(fa, 1) != 3 || PyArray_DIM(fa, 2) != 3 || PyArray_DIM(aa, 0) != M ||
+        PyArray_DIM(ba, 0) != M || PyArray_DIM(sa, 0) != M) {
+        PyErr_SetString(PyExc_ValueError, "p3p_canonical_lanes: f must be (M, 3, 3) and a, b, square (M,)");
+        goto fail;
+    }
+    dims[0] = M; dims[1] = 4; dims[2] = 3; dims[3] = 3;
+    Ra = (PyArrayObject *)PyArray_SimpleNew(4, dims, NPY_DOUBLE);
+    ta = (PyArrayObject *)PyArray_SimpleNew(3, dims, NPY_DOUBLE);
+    va = (PyArrayObject *)PyArray_SimpleNew(2, dims, NPY_BOOL);
+    na = (PyArrayObject *)PyArray_SimpleNew(1, dims, NPY_INTP);
+    sca = (PyArrayObject *)PyArray_SimpleNew(1, dims, NPY_BOOL);
+    if (!Ra || !ta || !va || !na || !sca) goto fail;
+    {
+        const double *f = (const double *)PyArray_DATA(fa), *A = (const double *)PyArray_DATA(aa),
+                     *B = (const double *)PyArray_DATA(ba);
+        const int *sq = (const int *)PyArray_DATA(sa);
+        double *Ro = (double *)PyArray_DATA(Ra), *to = (double *)PyArray_DATA(ta);
+        npy_bool *vo = (npy_bool *)PyArray_DATA(va), *so_ = (npy_bool *)PyArray_DATA(sca);
+        npy_intp *no = (npy_intp *)PyArray_DATA(na), m0;
+        Py_BEGIN_ALLOW_THREADS
+        for (m0 = 0; m0 < M; m0 += OP_LANES) {
+            double fl[9][OP_LANES], R[4][9][OP_LANES], t[4][3][OP_LANES], valid[4][OP_LANES];
+            op_orthogonal_geometry geo[OP_LANES];
+            const op_orthogonal_geometry *gp[OP_LANES];
+            int square[OP_LANES], n[OP_LANES], scalar[OP_LANES], l, k, s;
+            for (l = 0; l < OP_LANES; l++) {
+                const npy_intp m = (m0 + l < M) ? m0 + l : M - 1;
+                for (k = 0; k < 9; k++) fl[k][l] = f[9 * m + k];
+                square[l] = sq[m] != 0;
+                op_orthogonal_geometry_init(&geo[l], A[m], square[l] ? A[m] : B[m]);
+                gp[l] = &geo[l];
+            }
+            op_p3p_canonical_lanes((const double(*)[OP_LANES])fl, gp, square, R, t, valid, n, scalar);
+            for (l = 0; l < OP_LANES && m0 + l < M; l++) {
+                const npy_intp m = m0 + l;
+                no[m] = n[l];
+                so_[m] = scalar[l] != 0;
+                for (s = 0; s < 4; s++) {
+                    const int ok = valid[s][l] == 1.0;
+                    vo[4 * m + s] = (npy_bool)ok;
+                    for (k = 0; k < 9; k++) Ro[36 * m + 9 * s + k] = ok ? R[s][k][l] : NAN;
+                    for (k = 0; k < 3; k++) to[12 * m + 3 * s + k] = ok ? t[s][k][l] : NAN;
+                }
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    Py_DECREF(fa);
+    Py_DECREF(aa);
+    Py_DECREF(ba);
+    Py_DECREF(sa);
+    return Py_BuildValue("NNNNN", Ra, ta, va, na, sca);
+fail:
+    Py_XDECREF(fa);
+    Py_XDECREF(aa);
+    Py_XDECREF(ba);
+    Py_XDECREF(sa);
+    Py_XDECREF(Ra);
+    Py_XDECREF(ta);
+    Py_XDECREF(va);
+    Py_XDECREF(na);
+    Py_XDECREF(sca);
+    return NULL;
+}
 /* ===== end section: P3P ===== */
 
 /* ===== section: OLAE and pose ===== */
@@ -886,6 +979,7 @@ fail:
 static PyMethodDef core_methods[] = {
     /* ----- methods: P3P ----- */
     {"p3p_batch", core_p3p_batch, METH_VARARGS, core_p3p_batch_doc},
+    {"p3p_canonical_lanes", core_p3p_canonical_lanes, METH_VARARGS, core_p3p_canonical_lanes_doc},
     /* ----- methods: OLAE and pose ----- */
     {"olae", core_olae, METH_VARARGS, core_olae_doc},
     {"olae_target_init", core_olae_target_init, METH_VARARGS, core_olae_target_init_doc},

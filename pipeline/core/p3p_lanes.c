@@ -1,0 +1,313 @@
+/*
+ * The tailored P3P of p3p.c (op_p3p_kneip_orthogonal, op_p3p_kneip_square) for OP_LANES problems at
+ * once; see p3p_lanes.h for the API and lanes.h for why.  Build alone with
+ *     cc -std=c99 -Wall -Wextra -Wpedantic -Werror -O2 -c p3p_lanes.c
+ *
+ * This is a schedule, not a method: every value is computed by the same operations, in the same
+ * order, as in p3p.c (ISO C99: no FMA contraction, no reassociation), so each lane's accepted
+ * candidates are bit for bit those of the one-problem solver.  The steps below carry p3p.c's step
+ * numbers and function names so the two files can be read side by side.  What changes:
+ *  - every quantity is an array over the lanes and every step a loop over the lanes whose body is
+ *    straight-line code, so the compiler vectorises it (two lanes per SSE2 instruction, four per
+ *    AVX2 one in the x86-64-v3 clone);
+ *  - p3p.c's branches become selects: both sides are computed for every lane (a side the scalar
+ *    code would not have taken may produce inf or NaN; it is discarded, never used);
+ *  - p3p.c's early returns and compaction of candidates become validity masks: the quartic's
+ *    roots live in four fixed slots in the scalar order of appending (b1 - sq, b1 + sq from the
+ *    first quadratic, b2 - sq, b2 + sq from the second), and a slot stays valid through the depths,
+ *    the polish and the pose test exactly when the scalar code keeps that candidate.  The scalar
+ *    compaction never reorders (it only drops), so the valid slots, in slot order, are the scalar
+ *    results in its order;
+ *  - two pieces stay scalar: the bit estimate of the cube root (a 64-bit integer division by 3:
+ *    no packed form in SSE2/AVX2) and the trigonometric resolvent (acos/cos, three real roots of the
+ *    resolvent: a minority of problems), run only for the lanes that need it;
+ *  - bearings not unit to OP_UNIT_EXACT (p3p.c renormalises them, out of line) are not solved:
+ *    scalar[l] = 1 tells the caller to run the one-problem solver on that lane.
+ */
+#include "p3p_lanes.h"
+#include "p3p_consts.h"
+
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+/* GCC counts every floating-point operation as a possible trap (-ftrapping-math, the default) and
+ * then will not compute both sides of a select unconditionally: no if-conversion, no vectorisation.
+ * Nothing here reads the floating-point exception flags, and the flag changes no value (rounding,
+ * contraction and association rules are untouched), so it is lifted for this file only. */
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC optimize("no-trapping-math")
+#endif
+
+#if OP_QUARTIC_NEWTON != 0 || OP_CUBIC_NEWTON != 1
+#error "p3p_lanes.c implements OP_QUARTIC_NEWTON == 0 and OP_CUBIC_NEWTON == 1 only (p3p.c's counts)"
+#endif
+
+/* restrict in the definition only (C99 6.7.5.3: parameter qualifiers do not change the function's
+ * type): the outputs never overlap the inputs or each other, and the compiler must know it to
+ * vectorise without run-time overlap checks (which GCC's -O2 cost model does not allow). */
+OP_LANES_CLONES
+void op_p3p_canonical_lanes(const double f[restrict 9][OP_LANES], const op_orthogonal_geometry *const g[OP_LANES],
+                            const int square[OP_LANES], double R[restrict 4][9][OP_LANES],
+                            double t[restrict 4][3][OP_LANES], double valid[restrict 4][OP_LANES], int n[OP_LANES],
+                            int scalar[OP_LANES])
+{
+    const double third = 1.0 / 3.0;
+    /* per-lane geometry (op_p3p_kneip_orthogonal: g->u, g->d23sq, ...; op_p3p_kneip_square: the
+     * constants it passes, u = u^2 = inv_u = 1, and its own coefficients) */
+    double sq[OP_LANES], u[OP_LANES], u2[OP_LANES], inv_u[OP_LANES], a[OP_LANES], m2_inv_u[OP_LANES],
+        minv_u2[OP_LANES], geom_ok[OP_LANES], sc[OP_LANES];
+    /* step 1: op_tau */
+    double live[OP_LANES], x[OP_LANES], y[OP_LANES], z[OP_LANES], b[OP_LANES], inv_s[OP_LANES], g12[OP_LANES],
+        g23[OP_LANES], g13[OP_LANES];
+    /* step 2: the monic quartic */
+    double cA[OP_LANES], cB[OP_LANES], cC[OP_LANES], cD[OP_LANES];
+    /* step 3: op_quartic_real_roots */
+    double p[OP_LANES], q[OP_LANES], r[OP_LANES], Pt[OP_LANES], Q[OP_LANES], disc[OP_LANES], xc[OP_LANES],
+        y0[OP_LANES], rr[OP_LANES], ca_t[OP_LANES], m[OP_LANES];
+    uint64_t bits[OP_LANES];
+    double root[4][OP_LANES], rvalid[4][OP_LANES];
+    /* steps 4-5: depths, then the polish's acceptance */
+    double l1[4][OP_LANES], l2[4][OP_LANES], l3[4][OP_LANES], cand[4][OP_LANES];
+    /* polished depths: separate arrays, as "l1 = converged ? l1 : N1" in place would become a
+     * conditional store, which SSE2 cannot vectorise */
+    double k1[4][OP_LANES], k2[4][OP_LANES], k3[4][OP_LANES];
+    int l, s;
+
+    /* geometry checks of op_p3p_kneip_orthogonal (g->u > 0) and op_p3p_kneip_square (a in
+     * [OP_SIZE_MIN, OP_SIZE_MAX]); gathers through pointers: not vectorised, and tiny */
+    for (l = 0; l < OP_LANES; ++l) {
+        const op_orthogonal_geometry *gl = g[l];
+        const int sql = square[l] != 0;
+        sq[l] = sql ? 1.0 : 0.0;
+        a[l] = gl->a;
+        geom_ok[l] = (sql ? (gl->a >= OP_SIZE_MIN) & (gl->a <= OP_SIZE_MAX) : gl->u > 0.0) ? 1.0 : 0.0;
+        u[l] = sql ? 1.0 : gl->u;
+        u2[l] = sql ? 1.0 : gl->d23sq;
+        inv_u[l] = sql ? 1.0 : gl->inv_u;
+        /* the square solver's c[0], c[2], c[3] are -2.0 * (...), -2.0 * y * w, -w2: the same
+         * operations with these factors (-1.0 * w2 == -w2 exactly) */
+        m2_inv_u[l] = sql ? -2.0 : gl->m2_inv_u;
+        minv_u2[l] = sql ? -1.0 : gl->minv_u2;
+    }
+
+    /* step 1, op_tau_frame + op_tau_unit: the unit test (lanes failing it go to the scalar
+     * solver), the det test, the tau frame */
+    for (l = 0; l < OP_LANES; ++l) {
+        const double f10 = f[0][l], f11 = f[1][l], f12 = f[2][l];
+        const double f20 = f[3][l], f21 = f[4][l], f22 = f[5][l];
+        const double f30 = f[6][l], f31 = f[7][l], f32 = f[8][l];
+        const double n1 = f10 * f10 + f11 * f11 + f12 * f12, n2 = f20 * f20 + f21 * f21 + f22 * f22,
+                     n3 = f30 * f30 + f31 * f31 + f32 * f32;
+        const int unit = (fabs(n1 - 1.0) <= OP_UNIT_EXACT) & (fabs(n2 - 1.0) <= OP_UNIT_EXACT) &
+                         (fabs(n3 - 1.0) <= OP_UNIT_EXACT);
+        /* w = f1 x f2, det = w . f3, v = w x f1 */
+        const double w0 = f11 * f22 - f12 * f21, w1 = f12 * f20 - f10 * f22, w2 = f10 * f21 - f11 * f20;
+        const double det = w0 * f30 + w1 * f31 + w2 * f32;
+        const double v0 = w1 * f12 - w2 * f11, v1 = w2 * f10 - w0 * f12, v2 = w0 * f11 - w1 * f10;
+        const double ww = w0 * w0 + w1 * w1 + w2 * w2;
+        const double is = sqrt(ww) * (1.0 / ww);
+        const double d0 = f10 - f20, d1 = f11 - f21, d2 = f12 - f22;
+        const double e0 = f20 - f30, e1 = f21 - f31, e2 = f22 - f32;
+        const double h0 = f10 - f30, h1 = f11 - f31, h2 = f12 - f32;
+        x[l] = f10 * f30 + f11 * f31 + f12 * f32;
+        y[l] = (v0 * f30 + v1 * f31 + v2 * f32) * is;
+        z[l] = det * is;
+        b[l] = (f10 * f20 + f11 * f21 + f12 * f22) * is;
+        inv_s[l] = is;
+        g12[l] = d0 * d0 + d1 * d1 + d2 * d2;
+        g23[l] = e0 * e0 + e1 * e1 + e2 * e2;
+        g13[l] = h0 * h0 + h1 * h1 + h2 * h2;
+        live[l] = ((geom_ok[l] != 0.0) & unit & (fabs(det) > OP_DET_TOL)) ? 1.0 : 0.0;
+        sc[l] = ((geom_ok[l] != 0.0) & !unit) ? 1.0 : 0.0;
+    }
+
+    /* step 2: Table 4 row 3 (orthogonal) or row 4 (square), homogenised, factored, monic */
+    for (l = 0; l < OP_LANES; ++l) {
+        const double xl = x[l], yl = y[l], zl = z[l], bl = b[l];
+        const double y2 = yl * yl, w = xl - yl * bl, w2 = w * w;
+        const double c1_orth = minv_u2[l] * (u2[l] * (xl * xl + y2) - w2 - bl * bl * zl * zl);
+        const double c1_square = w2 + bl * bl * zl * zl - (xl * xl + y2);
+        cA[l] = m2_inv_u[l] * (bl * (y2 + zl * zl) - xl * yl);
+        cB[l] = sq[l] != 0.0 ? c1_square : c1_orth;
+        cC[l] = m2_inv_u[l] * yl * w;
+        cD[l] = minv_u2[l] * w2;
+    }
+
+    /* step 3, op_quartic_real_roots: depressed quartic, depressed resolvent cubic */
+    for (l = 0; l < OP_LANES; ++l) {
+        const double A = cA[l], B = cB[l], C = cC[l], D = cD[l];
+        const double A2 = A * A;
+        const double pl = B - 0.375 * A2;
+        const double ql = (0.125 * A2 - 0.5 * B) * A + C;
+        const double rl = ((-0.01171875 * A2 + 0.0625 * B) * A - 0.25 * C) * A + D;
+        const double p2 = pl * pl, q2 = ql * ql;
+        const double Ptl = -(p2 * (1.0 / 36.0) + rl * third);
+        const double Ql = pl * (rl * third - p2 * (1.0 / 108.0)) - 0.125 * q2;
+        const double dl = 0.25 * Ql * Ql + Ptl * Ptl * Ptl;
+        /* trigonometric form's inputs (clamped cosine), used where dl <= 0 */
+        const double rrl = sqrt(Ptl < 0.0 ? -Ptl : 0.0);
+        double ca = (rrl > 0.0) ? -0.5 * Ql / (rrl * rrl * rrl) : 1.0;
+        ca = ca > 1.0 ? 1.0 : ca;
+        ca = ca < -1.0 ? -1.0 : ca;
+        p[l] = pl;
+        q[l] = ql;
+        r[l] = rl;
+        Pt[l] = Ptl;
+        Q[l] = Ql;
+        disc[l] = dl;
+        rr[l] = rrl;
+        ca_t[l] = ca;
+        /* Cardano's argument, used where dl > 0 (NaN elsewhere is harmless: discarded) */
+        xc[l] = 0.5 * fabs(Ql) + sqrt(dl);
+    }
+    /* op_cardano_root, bit estimate of cbrt(x): integer division, not vectorised */
+    memcpy(bits, xc, sizeof bits);
+    for (l = 0; l < OP_LANES; ++l) bits[l] = bits[l] / 3u + UINT64_C(0x2A9F7893782DA1CE);
+    memcpy(y0, bits, sizeof y0);
+    /* op_cardano_root's two Halley steps and division, then m = -copysign(root, Q) */
+    for (l = 0; l < OP_LANES; ++l) {
+        const double xl = xc[l], yl = y0[l];
+        const double tt = yl * yl * yl * (1.0 / xl);
+        const double aa = tt + 2.0;
+        const double bb = 2.0 * tt + 1.0;
+        const double ta3 = tt * (aa * aa * aa);
+        const double b3 = bb * bb * bb;
+        const double Np = ta3 + 2.0 * b3;
+        const double Mp = 2.0 * ta3 + b3;
+        const double cr = (yl * yl * (aa * aa) * (Np * Np) - Pt[l] * (bb * bb) * (Mp * Mp)) / (yl * aa * bb * Np * Mp);
+        /* op_cardano_root's guard: 0 -> 0, NaN stays NaN */
+        const double root3 = xl > 0.0 ? cr : (xl == 0.0 ? 0.0 : xl);
+        m[l] = -copysign(root3, Q[l]);
+    }
+    /* three real roots of the resolvent: the largest, trigonometric form, only where needed */
+    for (l = 0; l < OP_LANES; ++l)
+        if (live[l] != 0.0 && !(disc[l] > 0.0)) m[l] = 2.0 * rr[l] * cos(acos(ca_t[l]) * third);
+    /* Newton on the resolvent, then Ferrari's two quadratics: 4 fixed root slots */
+    for (l = 0; l < OP_LANES; ++l) {
+        const double A = cA[l], pl = p[l], ql = q[l], rl = r[l];
+        const double c1 = 0.25 * (pl * pl) - rl, c0 = -0.125 * (ql * ql); /* the resolvent's coefficients */
+        double ml = m[l] - pl * third;
+        { /* the OP_CUBIC_NEWTON = 1 Newton step (a loop of one here would keep GCC from vectorising) */
+            const double fm = ((ml + pl) * ml + c1) * ml + c0;
+            const double dm = (3.0 * ml + 2.0 * pl) * ml + c1;
+            ml = (dm != 0.0) ? ml - fm / dm : ml;
+        }
+        ml = (ml > 0.0) ? ml : 0.0; /* also maps NaN to 0 */
+        {
+            const double sl = sqrt(2.0 * ml);
+            const double hs = ql * sl * (0.25 / ml);
+            const double e = (ml + 0.5 * pl) * (ml + 0.5 * pl) - rl;
+            const double he = sqrt(e > 0.0 ? e : 0.0);
+            const double h = (sl > 0.0) ? hs : he;
+            const double hm = -0.5 * (ml + pl);
+            const double d1 = hm - h, d2 = hm + h;
+            const double b1 = 0.5 * sl - 0.25 * A, b2 = -0.5 * sl - 0.25 * A;
+            const double sq1 = sqrt(d1), sq2 = sqrt(d2); /* NaN where d < 0: slot invalid */
+            root[0][l] = b1 - sq1;
+            root[1][l] = b1 + sq1;
+            root[2][l] = b2 - sq2;
+            root[3][l] = b2 + sq2;
+            /* masks are 1.0 / 0.0 and combine by multiplication: a select whose chosen side is a
+             * load (live[l] here) would be a conditional load, which SSE2 cannot vectorise */
+            rvalid[0][l] = rvalid[1][l] = live[l] * ((d1 >= 0.0) ? 1.0 : 0.0);
+            rvalid[2][l] = rvalid[3][l] = live[l] * ((d2 >= 0.0) ? 1.0 : 0.0);
+        }
+    }
+
+    /* step 4, op_depths with canonical = 1, p1 = d12 = 1, p2 = u (as op_candidates_canonical) */
+    for (s = 0; s < 4; ++s) {
+        for (l = 0; l < OP_LANES; ++l) {
+            const double p1 = 1.0, d12 = 1.0, p2 = u[l];
+            const double rt = root[s][l];
+            const int in_range = fabs(rt) <= 1.0 + OP_COS_TOL;
+            const double ct = rt > 1.0 ? 1.0 : (rt < -1.0 ? -1.0 : rt);
+            const double num = x[l] * p1 + (ct * p2 - d12 * b[l]) * y[l]; /* cot(alpha) = num / den */
+            const double den = x[l] * ct * p2 + (d12 - p1) * y[l];
+            const double h2 = num * num + den * den;
+            const double ih2 = 1.0 / h2;
+            const double h = sqrt(h2);
+            const double sa = fabs(den);
+            const double ca = den < 0.0 ? -num : num;
+            /* h^2 l3 = |(p1 h^2 - k ca, p2 h^2 - k sa ct, k sa sin)|: no division before the square root */
+            const double k = d12 * (sa * b[l] + ca), E1 = p1 * h2 - k * ca, Ls = k * sa, E2 = p2 * h2 - Ls * ct;
+            l2[s][l] = d12 * sa * inv_s[l] * ih2 * h;
+            l1[s][l] = k * ih2 * h;
+            l3[s][l] = sqrt(E1 * E1 + E2 * E2 + Ls * Ls * (1.0 - ct * ct)) * ih2;
+            cand[s][l] = rvalid[s][l] * ((in_range & (h2 > 0.0)) ? 1.0 : 0.0);
+        }
+    }
+
+    /* step 5, op_polish_depths with D = (1, u^2, 1 + u^2): the converged test; the Gauss-Newton step
+     * for every lane, kept where not converged; the acceptance test */
+    for (s = 0; s < 4; ++s) {
+        for (l = 0; l < OP_LANES; ++l) {
+            const double D0 = 1.0, D1 = u2[l], D2 = 1.0 + u2[l];
+            const double G12 = g12[l], G23 = g23[l], G13 = g13[l];
+            const double t12 = 0.5 * OP_ACCEPT_TOL * D0, t23 = 0.5 * OP_ACCEPT_TOL * D1, t13 = 0.5 * OP_ACCEPT_TOL * D2;
+            const double s12 = 0.5 * OP_GN_TOL * D0, s23 = 0.5 * OP_GN_TOL * D1, s13 = 0.5 * OP_GN_TOL * D2;
+            const double L1 = l1[s][l], L2 = l2[s][l], L3 = l3[s][l];
+            const double h12 = 0.5 * ((L1 - L2) * (L1 - L2) + L1 * L2 * G12 - D0);
+            const double h23 = 0.5 * ((L2 - L3) * (L2 - L3) + L2 * L3 * G23 - D1);
+            const double h13 = 0.5 * ((L1 - L3) * (L1 - L3) + L1 * L3 * G13 - D2);
+            const int converged = (fabs(h12) <= s12) & (fabs(h23) <= s23) & (fabs(h13) <= s13);
+            /* one Gauss-Newton step, half Jacobian [[ja, jb, 0], [0, jc, jd], [je, 0, jf]] by its adjugate */
+            const double c12 = 1.0 - 0.5 * G12, c23 = 1.0 - 0.5 * G23, c13 = 1.0 - 0.5 * G13;
+            const double ja = L1 - c12 * L2, jb = L2 - c12 * L1;
+            const double jc = L2 - c23 * L3, jd = L3 - c23 * L2;
+            const double je = L1 - c13 * L3, jf = L3 - c13 * L1;
+            const double det = ja * jc * jf + jb * jd * je;
+            const double inv = (det != 0.0) ? 1.0 / det : 0.0;
+            const double X = jf * h23 - jd * h13;
+            const double N1 = L1 - (jc * jf * h12 - jb * X) * inv;
+            const double N2 = L2 - (jd * je * h12 + ja * X) * inv;
+            const double N3 = L3 - (jc * (ja * h13 - je * h12) + jb * je * h23) * inv;
+            const double k12 = 0.5 * ((N1 - N2) * (N1 - N2) + N1 * N2 * G12 - D0);
+            const double k23 = 0.5 * ((N2 - N3) * (N2 - N3) + N2 * N3 * G23 - D1);
+            const double k13 = 0.5 * ((N1 - N3) * (N1 - N3) + N1 * N3 * G13 - D2);
+            /* converged: accepted on its depths alone (OP_GN_TOL <= OP_ACCEPT_TOL); else the polished
+             * candidate's relative residuals within OP_ACCEPT_TOL and depths > 0 (NaN fails) */
+            const double ok_conv = ((L1 > 0.0) & (L2 > 0.0) & (L3 > 0.0)) ? 1.0 : 0.0;
+            const double ok_step = ((fabs(k12) <= t12) & (fabs(k23) <= t23) & (fabs(k13) <= t13) & (N1 > 0.0) &
+                                    (N2 > 0.0) & (N3 > 0.0)) ? 1.0 : 0.0;
+            k1[s][l] = converged ? L1 : N1;
+            k2[s][l] = converged ? L2 : N2;
+            k3[s][l] = converged ? L3 : N3;
+            cand[s][l] *= converged ? ok_conv : ok_step;
+        }
+    }
+
+    /* steps 6-7, op_pose_canonical: ex = X2 - X1, ey = (X3 - X2) / u, t = a X1; the orthonormality
+     * test decides the slot's validity */
+    for (s = 0; s < 4; ++s) {
+        for (l = 0; l < OP_LANES; ++l) {
+            const double L1 = k1[s][l], L2 = k2[s][l], L3 = k3[s][l], iu = inv_u[l], al = a[l];
+            const double X0 = L1 * f[0][l], X1 = L1 * f[1][l], X2 = L1 * f[2][l];
+            const double Y0 = L2 * f[3][l], Y1 = L2 * f[4][l], Y2 = L2 * f[5][l];
+            const double ex0 = Y0 - X0, ex1 = Y1 - X1, ex2 = Y2 - X2;
+            const double ey0 = (L3 * f[6][l] - Y0) * iu, ey1 = (L3 * f[7][l] - Y1) * iu,
+                         ey2 = (L3 * f[8][l] - Y2) * iu;
+            const double t0 = al * X0, t1 = al * X1, t2 = al * X2;
+            const double xx = ex0 * ex0 + ex1 * ex1 + ex2 * ex2, yy = ey0 * ey0 + ey1 * ey1 + ey2 * ey2,
+                         xy = ex0 * ey0 + ex1 * ey1 + ex2 * ey2;
+            const int ortho = fabs(xx - 1.0) + fabs(yy - 1.0) + fabs(xy) + (t0 + t1 + t2) * 0.0 <= OP_ORTHO_TOL;
+            R[s][0][l] = ex0;
+            R[s][1][l] = ey0;
+            R[s][2][l] = ex1 * ey2 - ex2 * ey1;
+            R[s][3][l] = ex1;
+            R[s][4][l] = ey1;
+            R[s][5][l] = ex2 * ey0 - ex0 * ey2;
+            R[s][6][l] = ex2;
+            R[s][7][l] = ey2;
+            R[s][8][l] = ex0 * ey1 - ex1 * ey0;
+            t[s][0][l] = t0;
+            t[s][1][l] = t1;
+            t[s][2][l] = t2;
+            valid[s][l] = cand[s][l] * (ortho ? 1.0 : 0.0);
+        }
+    }
+    for (l = 0; l < OP_LANES; ++l) {
+        n[l] = (int)(valid[0][l] + valid[1][l] + valid[2][l] + valid[3][l]);
+        scalar[l] = (int)sc[l];
+    }
+}
