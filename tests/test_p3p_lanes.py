@@ -1,0 +1,189 @@
+"""op_p3p_canonical_lanes (pipeline/core/p3p_lanes.c): four tailored P3P problems side by side.
+
+The lane routine is a faster schedule of the one-problem solvers' arithmetic, so every check here is
+exact (np.array_equal, not allclose) against op_p3p_kneip_orthogonal / op_p3p_kneip_square called
+through the public Python API (pipeline.p3p), on thesis-protocol problems.
+"""
+import os
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from pipeline import _core, p3p, protocol
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CORE = os.path.join(ROOT, "pipeline", "core")
+N = 20_000
+
+
+def lanes(f, a, b, square):
+    """The lane solver on a batch; R, t compacted so the valid slots come first, in slot order."""
+    M = len(f)
+    R, t, v, n, sc = _core.p3p_canonical_lanes(f, np.broadcast_to(a, M).astype(float),
+                                               np.broadcast_to(b, M).astype(float),
+                                               np.broadcast_to(square, M).astype(bool))
+    assert R.shape == (M, 4, 3, 3) and t.shape == (M, 4, 3) and v.shape == (M, 4)
+    assert np.array_equal(v.sum(axis=1), n)
+    assert np.isfinite(R[v]).all() and np.isfinite(t[v]).all()
+    assert np.isnan(R[~v]).all() and np.isnan(t[~v]).all()
+    order = np.argsort(~v, axis=1, kind="stable")  # valid slots first, keeping their order
+    Rc = np.take_along_axis(R, order[:, :, None, None], axis=1)
+    tc = np.take_along_axis(t, order[:, :, None], axis=1)
+    return Rc, tc, n, sc
+
+
+def one_problem(f, a, b, square):
+    """The one-problem solvers, problem by problem as the lane asks (square or orthogonal)."""
+    M = len(f)
+    a, b, square = (np.broadcast_to(x, M) for x in (a, b, square))
+    R = np.full((M, 4, 3, 3), np.nan)
+    t = np.full((M, 4, 3), np.nan)
+    n = np.zeros(M, dtype=np.intp)
+    o = ~square
+    if o.any():
+        R[o], t[o], n[o] = p3p.kneip_orthogonal(f[o], a[o], b[o])
+    if square.any():
+        R[square], t[square], n[square] = p3p.kneip_square(f[square], a[square])
+    return R, t, n
+
+
+def assert_same(got, ref, where=None):
+    Rc, tc, n, sc = got
+    R0, t0, n0 = ref
+    keep = ~sc if where is None else (~sc & where)
+    assert np.array_equal(n[keep], n0[keep])
+    assert np.array_equal(Rc[keep], R0[keep], equal_nan=True)  # NaN only beyond n, on both sides
+    assert np.array_equal(tc[keep], t0[keep], equal_nan=True)
+
+
+def resolvent_has_three_real_roots(f, u):
+    """Where p3p.c takes the trigonometric form of the resolvent (disc <= 0), recomputed in NumPy
+    from p3p.c's formulas (the sign only; a borderline case either way does not matter here)."""
+    f1, f2, f3 = f[:, 0], f[:, 1], f[:, 2]
+    dot = lambda p, q: np.einsum("ni,ni->n", p, q)
+    w = np.cross(f1, f2)
+    inv_s = 1.0 / np.sqrt(dot(w, w))
+    x, y, z, b = dot(f1, f3), dot(np.cross(w, f1), f3) * inv_s, dot(w, f3) * inv_s, dot(f1, f2) * inv_s
+    wq = x - y * b
+    A = -2.0 / u * (b * (y * y + z * z) - x * y)
+    B = -1.0 / u**2 * (u * u * (x * x + y * y) - wq * wq - b * b * z * z)
+    C = -2.0 / u * y * wq
+    D = -1.0 / u**2 * wq * wq
+    p = B - 0.375 * A * A
+    q = (0.125 * A * A - 0.5 * B) * A + C
+    r = ((-0.01171875 * A * A + 0.0625 * B) * A - 0.25 * C) * A + D
+    Pt = -(p * p / 36.0 + r / 3.0)
+    Q = p * (r / 3.0 - p * p / 108.0) - 0.125 * q * q
+    return 0.25 * Q * Q + Pt**3 <= 0.0
+
+
+@pytest.mark.parametrize("u, square", [(1.0, False), (3.0, False), (1.0, True)])
+def test_lanes_equal_the_one_problem_solver(u, square):
+    f = protocol.thesis_trials(N, u, seed=2026)["bearings"]
+    got = lanes(f, 1.0, u, square)
+    ref = one_problem(f, 1.0, u, square)
+    assert not got[3].any()  # protocol bearings are unit: no lane left to the scalar solver
+    assert_same(got, ref)
+    # the trigonometric resolvent branch (scalar fix-up loop in the lanes) occurs and agrees
+    trig = resolvent_has_three_real_roots(f, u)
+    assert trig.sum() >= 10
+    assert_same(got, ref, where=trig)
+    assert (ref[2][trig] > 0).all()
+
+
+def test_mixed_square_and_orthogonal_lanes_and_sizes():
+    """Every lane of a group its own problem: square or not, u = 1 or 3, its own size; the batch
+    size is not a multiple of 4 (the binding pads the last group)."""
+    rng = np.random.default_rng(7)
+    M = 8003
+    u = np.where(rng.random(M) < 0.5, 1.0, 3.0)
+    f = np.where((u == 1.0)[:, None, None], protocol.thesis_trials(M, 1.0, seed=31)["bearings"],
+                 protocol.thesis_trials(M, 3.0, seed=32)["bearings"])
+    square = (u == 1.0) & (rng.random(M) < 0.5)
+    scale = 10.0 ** rng.uniform(-3, 3, M)
+    a, b = scale, scale * u
+    got = lanes(f, a, b, square)
+    assert not got[3].any()
+    groups = square[: M - M % 4].reshape(-1, 4)
+    assert (groups.any(axis=1) & ~groups.all(axis=1)).sum() > 100  # mixed groups do occur
+    assert_same(got, one_problem(f, a, b, square))
+
+
+def _corrupt(kind, f):
+    f = f.copy()
+    if kind == "nan":
+        f[1, 0] = np.nan
+    elif kind == "inf":
+        f[2, 1] = np.inf
+    elif kind == "zero":
+        f[0] = 0.0
+    elif kind == "non_unit":  # beyond OP_UNIT_TOL: the scalar solver refuses it
+        f[0] *= 1.01
+    elif kind == "slightly_non_unit":  # within OP_UNIT_TOL: the scalar solver renormalises
+        f[2] *= 1.0 + 1e-9
+    elif kind == "coplanar":
+        g = f[0] + f[1]
+        f[2] = g / np.linalg.norm(g)
+    elif kind == "identical":
+        f[1] = f[0]
+    return f
+
+
+@pytest.mark.parametrize("kind", ["nan", "inf", "zero", "non_unit", "slightly_non_unit", "coplanar",
+                                  "identical", "bad_edge", "nan_edge"])
+def test_bad_lane_does_not_affect_the_others(kind):
+    M = 400
+    f = protocol.thesis_trials(M, 3.0, seed=5)["bearings"]
+    rng = np.random.default_rng(3)
+    square = rng.random(M) < 0.3
+    a = np.ones(M)
+    b = np.where(square, 1.0, 3.0)
+    clean = lanes(f, a, b, square)
+    bad = np.zeros(M, dtype=bool)
+    bad[np.arange(0, M, 4) + rng.integers(0, 4, M // 4)] = True  # one bad lane per group
+    fb, ab = f.copy(), a.copy()
+    for m in np.flatnonzero(bad):
+        if kind == "bad_edge":
+            ab[m] = -1.0
+        elif kind == "nan_edge":
+            ab[m] = np.nan
+        else:
+            fb[m] = _corrupt(kind, f[m])
+    got = lanes(fb, ab, b, square)
+    ref = one_problem(fb, ab, b, square)
+    Rc, tc, n, sc = got
+    # the bad lane: refused (n = 0) or handed to the scalar solver; never a wrong answer
+    assert ((n[bad] == 0) | sc[bad]).all()
+    assert_same(got, ref)  # where the lanes answer, it is the scalar answer (incl. n = 0)
+    if kind == "slightly_non_unit":
+        assert sc[bad].all() and (ref[2][bad] > 0).all()  # renormalisation: the scalar path's job
+    # the good lanes of the same groups are untouched, bit for bit
+    good = ~bad
+    for x, y in zip(got[:3], clean[:3]):
+        assert np.array_equal(x[good], y[good], equal_nan=True)
+    assert not sc[good].any()
+
+
+def test_binding_rejects_wrong_shapes():
+    f = protocol.thesis_trials(3, 1.0, seed=1)["bearings"]
+    with pytest.raises(ValueError):
+        _core.p3p_canonical_lanes(f.reshape(3, 9), np.ones(3), np.ones(3), np.zeros(3, bool))
+    with pytest.raises(ValueError):
+        _core.p3p_canonical_lanes(f, np.ones(2), np.ones(3), np.zeros(3, bool))
+    R, t, v, n, sc = _core.p3p_canonical_lanes(f[:0], np.ones(0), np.ones(0), np.zeros(0, bool))
+    assert R.shape == (0, 4, 3, 3) and n.shape == (0,)
+
+
+def test_lanes_core_builds_standalone_c99(tmp_path):
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        pytest.skip("no C compiler")
+    src = os.path.join(CORE, "p3p_lanes.c")
+    res = subprocess.run([cc, "-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-O2", "-c", src,
+                          "-I", CORE, "-o", str(tmp_path / "p3p_lanes.o")], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    for name in ("p3p_lanes.c", "p3p_lanes.h", "p3p_consts.h"):
+        text = open(os.path.join(CORE, name)).read()
+        assert "Python.h" not in text and "malloc" not in text
