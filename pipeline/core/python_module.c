@@ -891,40 +891,24 @@ static PyObject *bench_pose(PyObject *self, PyObject *args)
             Py_ssize_t rep;
             c0 = op_bench_cpu_ns();
             t0 = op_bench_now_ns();
-            for (rep = 0; rep < reps; rep++) {
-                if (batch) {
-                    op_estimate_pose_batch(tg, f, vis, (long)M, flags, bR, bR + 9 * M, bi, bi + 3 * M,
-                                           bR + 12 * M, bR + 13 * M, bok);
-                    for (m = 0; m < M; m++) {
-                        chk += bok[m];
-                        if (bok[m]) chk += bR[9 * M + 3 * m + 2];
-                    }
-                    continue;
-                }
+            for (rep = 0; rep < reps; rep++)
                 for (m = 0; m < M; m++) {
                     int ok = op_estimate_pose(tg, f + 3 * N * m, vis + N * m, flags, R, t, triple, &ncand,
                                               &rms, resid);
                     chk += ok;
                     if (ok) chk += t[2];
                 }
-            }
             t1 = op_bench_now_ns();
             c1 = op_bench_cpu_ns();
             res[r] = (t1 - t0) / ((double)M * (double)reps);
             res[rounds + r] = (c1 - c0) / ((double)M * (double)reps);
         }
         Py_END_ALLOW_THREADS
-        PyMem_Free(bR);
-        PyMem_Free(bi);
-        PyMem_Free(bok);
         Py_DECREF(fa);
         Py_DECREF(va);
         return Py_BuildValue("Nd", (PyObject *)out, chk);
     }
 fail:
-    PyMem_Free(bR);
-    PyMem_Free(bi);
-    PyMem_Free(bok);
     Py_XDECREF(fa);
     Py_XDECREF(va);
     Py_XDECREF(out);
