@@ -72,7 +72,8 @@ void op_p3p_canonical_lanes(const double f[restrict 9][OP_LANES], const op_ortho
     /* polished depths: separate arrays, as "l1 = converged ? l1 : N1" in place would become a
      * conditional store, which SSE2 cannot vectorise */
     double k1[4][OP_LANES], k2[4][OP_LANES], k3[4][OP_LANES];
-    int l, s;
+    double any4;
+    int l, s, nslots;
 
     /* geometry checks of op_p3p_kneip_orthogonal (g->u > 0) and op_p3p_kneip_square (a in
      * [OP_SIZE_MIN, OP_SIZE_MAX]); gathers through pointers: not vectorised, and tiny */
@@ -204,19 +205,32 @@ void op_p3p_canonical_lanes(const double f[restrict 9][OP_LANES], const op_ortho
             const double d1 = hm - h, d2 = hm + h;
             const double b1 = 0.5 * sl - 0.25 * A, b2 = -0.5 * sl - 0.25 * A;
             const double sq1 = sqrt(d1), sq2 = sqrt(d2); /* NaN where d < 0: slot invalid */
-            root[0][l] = b1 - sq1;
-            root[1][l] = b1 + sq1;
+            /* the scalar list is (b1 - sq1, b1 + sq1) if d1 >= 0, then (b2 - sq2, b2 + sq2) if d2 >= 0:
+             * slots 0, 1 hold its first two entries, slots 2, 3 the last two of a four-root list,
+             * so slots 2, 3 are rarely used in any lane and steps 4-7 usually skip them */
+            const int r1 = d1 >= 0.0, r2 = d2 >= 0.0;
+            root[0][l] = r1 ? b1 - sq1 : b2 - sq2;
+            root[1][l] = r1 ? b1 + sq1 : b2 + sq2;
             root[2][l] = b2 - sq2;
             root[3][l] = b2 + sq2;
             /* masks are 1.0 / 0.0 and combine by multiplication: a select whose chosen side is a
              * load (live[l] here) would be a conditional load, which SSE2 cannot vectorise */
-            rvalid[0][l] = rvalid[1][l] = live[l] * ((d1 >= 0.0) ? 1.0 : 0.0);
-            rvalid[2][l] = rvalid[3][l] = live[l] * ((d2 >= 0.0) ? 1.0 : 0.0);
+            rvalid[0][l] = rvalid[1][l] = live[l] * ((r1 | r2) ? 1.0 : 0.0);
+            rvalid[2][l] = rvalid[3][l] = live[l] * ((r1 & r2) ? 1.0 : 0.0);
         }
     }
 
+    /* slots 2, 3 are used by no lane (the common case: two real roots or none): steps 4-7 run on
+     * slots 0, 1 only (a branch on the whole group, not inside a lane loop) */
+    any4 = 0.0;
+    for (l = 0; l < OP_LANES; ++l) {
+        any4 += rvalid[2][l];
+        valid[2][l] = valid[3][l] = 0.0;
+    }
+    nslots = any4 > 0.0 ? 4 : 2;
+
     /* step 4, op_depths with canonical = 1, p1 = d12 = 1, p2 = u (as op_candidates_canonical) */
-    for (s = 0; s < 4; ++s) {
+    for (s = 0; s < nslots; ++s) {
         for (l = 0; l < OP_LANES; ++l) {
             const double p1 = 1.0, d12 = 1.0, p2 = u[l];
             const double rt = root[s][l];
@@ -240,7 +254,7 @@ void op_p3p_canonical_lanes(const double f[restrict 9][OP_LANES], const op_ortho
 
     /* step 5, op_polish_depths with D = (1, u^2, 1 + u^2): the converged test; the Gauss-Newton step
      * for every lane, kept where not converged; the acceptance test */
-    for (s = 0; s < 4; ++s) {
+    for (s = 0; s < nslots; ++s) {
         for (l = 0; l < OP_LANES; ++l) {
             const double D0 = 1.0, D1 = u2[l], D2 = 1.0 + u2[l];
             const double G12 = g12[l], G23 = g23[l], G13 = g13[l];
@@ -279,7 +293,7 @@ void op_p3p_canonical_lanes(const double f[restrict 9][OP_LANES], const op_ortho
 
     /* steps 6-7, op_pose_canonical: ex = X2 - X1, ey = (X3 - X2) / u, t = a X1; the orthonormality
      * test decides the slot's validity */
-    for (s = 0; s < 4; ++s) {
+    for (s = 0; s < nslots; ++s) {
         for (l = 0; l < OP_LANES; ++l) {
             const double L1 = k1[s][l], L2 = k2[s][l], L3 = k3[s][l], iu = inv_u[l], al = a[l];
             const double X0 = L1 * f[0][l], X1 = L1 * f[1][l], X2 = L1 * f[2][l];
