@@ -72,6 +72,8 @@ void op_p3p_canonical_lanes(const double f[restrict 9][OP_LANES], const op_ortho
     /* polished depths: separate arrays, as "l1 = converged ? l1 : N1" in place would become a
      * conditional store, which SSE2 cannot vectorise */
     double k1[4][OP_LANES], k2[4][OP_LANES], k3[4][OP_LANES];
+    double H12[4][OP_LANES], H23[4][OP_LANES], H13[4][OP_LANES], conv[4][OP_LANES], polish[4][OP_LANES], need;
+    double(*K1)[OP_LANES], (*K2)[OP_LANES], (*K3)[OP_LANES];
     double any4;
     int l, s, nslots;
 
@@ -252,50 +254,76 @@ void op_p3p_canonical_lanes(const double f[restrict 9][OP_LANES], const op_ortho
         }
     }
 
-    /* step 5, op_polish_depths with D = (1, u^2, 1 + u^2): the converged test; the Gauss-Newton step
-     * for every lane, kept where not converged; the acceptance test */
+    /* step 5, op_polish_depths with D = (1, u^2, 1 + u^2), in two passes: the residuals and the
+     * converged test (a converged candidate is accepted on its depths alone: OP_GN_TOL <=
+     * OP_ACCEPT_TOL); then, only if some valid slot of some lane did not converge (rare at
+     * OP_GN_TOL = 1e-13), the Gauss-Newton step for every lane, kept where not converged, and the
+     * acceptance test of the polished candidate */
     for (s = 0; s < nslots; ++s) {
         for (l = 0; l < OP_LANES; ++l) {
             const double D0 = 1.0, D1 = u2[l], D2 = 1.0 + u2[l];
-            const double G12 = g12[l], G23 = g23[l], G13 = g13[l];
-            const double t12 = 0.5 * OP_ACCEPT_TOL * D0, t23 = 0.5 * OP_ACCEPT_TOL * D1, t13 = 0.5 * OP_ACCEPT_TOL * D2;
             const double s12 = 0.5 * OP_GN_TOL * D0, s23 = 0.5 * OP_GN_TOL * D1, s13 = 0.5 * OP_GN_TOL * D2;
             const double L1 = l1[s][l], L2 = l2[s][l], L3 = l3[s][l];
-            const double h12 = 0.5 * ((L1 - L2) * (L1 - L2) + L1 * L2 * G12 - D0);
-            const double h23 = 0.5 * ((L2 - L3) * (L2 - L3) + L2 * L3 * G23 - D1);
-            const double h13 = 0.5 * ((L1 - L3) * (L1 - L3) + L1 * L3 * G13 - D2);
+            const double h12 = 0.5 * ((L1 - L2) * (L1 - L2) + L1 * L2 * g12[l] - D0);
+            const double h23 = 0.5 * ((L2 - L3) * (L2 - L3) + L2 * L3 * g23[l] - D1);
+            const double h13 = 0.5 * ((L1 - L3) * (L1 - L3) + L1 * L3 * g13[l] - D2);
             const int converged = (fabs(h12) <= s12) & (fabs(h23) <= s23) & (fabs(h13) <= s13);
-            /* one Gauss-Newton step, half Jacobian [[ja, jb, 0], [0, jc, jd], [je, 0, jf]] by its adjugate */
-            const double c12 = 1.0 - 0.5 * G12, c23 = 1.0 - 0.5 * G23, c13 = 1.0 - 0.5 * G13;
-            const double ja = L1 - c12 * L2, jb = L2 - c12 * L1;
-            const double jc = L2 - c23 * L3, jd = L3 - c23 * L2;
-            const double je = L1 - c13 * L3, jf = L3 - c13 * L1;
-            const double det = ja * jc * jf + jb * jd * je;
-            const double inv = (det != 0.0) ? 1.0 / det : 0.0;
-            const double X = jf * h23 - jd * h13;
-            const double N1 = L1 - (jc * jf * h12 - jb * X) * inv;
-            const double N2 = L2 - (jd * je * h12 + ja * X) * inv;
-            const double N3 = L3 - (jc * (ja * h13 - je * h12) + jb * je * h23) * inv;
-            const double k12 = 0.5 * ((N1 - N2) * (N1 - N2) + N1 * N2 * G12 - D0);
-            const double k23 = 0.5 * ((N2 - N3) * (N2 - N3) + N2 * N3 * G23 - D1);
-            const double k13 = 0.5 * ((N1 - N3) * (N1 - N3) + N1 * N3 * G13 - D2);
-            /* converged: accepted on its depths alone (OP_GN_TOL <= OP_ACCEPT_TOL); else the polished
-             * candidate's relative residuals within OP_ACCEPT_TOL and depths > 0 (NaN fails) */
             const double ok_conv = ((L1 > 0.0) & (L2 > 0.0) & (L3 > 0.0)) ? 1.0 : 0.0;
-            const double ok_step = ((fabs(k12) <= t12) & (fabs(k23) <= t23) & (fabs(k13) <= t13) & (N1 > 0.0) &
-                                    (N2 > 0.0) & (N3 > 0.0)) ? 1.0 : 0.0;
-            k1[s][l] = converged ? L1 : N1;
-            k2[s][l] = converged ? L2 : N2;
-            k3[s][l] = converged ? L3 : N3;
-            cand[s][l] *= converged ? ok_conv : ok_step;
+            H12[s][l] = h12;
+            H23[s][l] = h23;
+            H13[s][l] = h13;
+            conv[s][l] = converged ? 1.0 : 0.0;
+            polish[s][l] = converged ? 0.0 : cand[s][l];
+            cand[s][l] *= converged ? ok_conv : 1.0;
         }
     }
+    need = 0.0;
+    for (s = 0; s < nslots; ++s)
+        for (l = 0; l < OP_LANES; ++l) need += polish[s][l];
+    if (need > 0.0) {
+        for (s = 0; s < nslots; ++s) {
+            for (l = 0; l < OP_LANES; ++l) {
+                const double D0 = 1.0, D1 = u2[l], D2 = 1.0 + u2[l];
+                const double G12 = g12[l], G23 = g23[l], G13 = g13[l];
+                const double t12 = 0.5 * OP_ACCEPT_TOL * D0, t23 = 0.5 * OP_ACCEPT_TOL * D1,
+                             t13 = 0.5 * OP_ACCEPT_TOL * D2;
+                const double L1 = l1[s][l], L2 = l2[s][l], L3 = l3[s][l];
+                const double h12 = H12[s][l], h23 = H23[s][l], h13 = H13[s][l];
+                const int converged = conv[s][l] != 0.0;
+                /* one Gauss-Newton step, half Jacobian [[ja, jb, 0], [0, jc, jd], [je, 0, jf]] by its adjugate */
+                const double c12 = 1.0 - 0.5 * G12, c23 = 1.0 - 0.5 * G23, c13 = 1.0 - 0.5 * G13;
+                const double ja = L1 - c12 * L2, jb = L2 - c12 * L1;
+                const double jc = L2 - c23 * L3, jd = L3 - c23 * L2;
+                const double je = L1 - c13 * L3, jf = L3 - c13 * L1;
+                const double det = ja * jc * jf + jb * jd * je;
+                const double inv = (det != 0.0) ? 1.0 / det : 0.0;
+                const double X = jf * h23 - jd * h13;
+                const double N1 = L1 - (jc * jf * h12 - jb * X) * inv;
+                const double N2 = L2 - (jd * je * h12 + ja * X) * inv;
+                const double N3 = L3 - (jc * (ja * h13 - je * h12) + jb * je * h23) * inv;
+                const double k12 = 0.5 * ((N1 - N2) * (N1 - N2) + N1 * N2 * G12 - D0);
+                const double k23 = 0.5 * ((N2 - N3) * (N2 - N3) + N2 * N3 * G23 - D1);
+                const double k13 = 0.5 * ((N1 - N3) * (N1 - N3) + N1 * N3 * G13 - D2);
+                /* accept: relative residuals within OP_ACCEPT_TOL, depths > 0; NaN fails */
+                const double ok_step = ((fabs(k12) <= t12) & (fabs(k23) <= t23) & (fabs(k13) <= t13) &
+                                        (N1 > 0.0) & (N2 > 0.0) & (N3 > 0.0)) ? 1.0 : 0.0;
+                k1[s][l] = converged ? L1 : N1;
+                k2[s][l] = converged ? L2 : N2;
+                k3[s][l] = converged ? L3 : N3;
+                cand[s][l] *= converged ? 1.0 : ok_step;
+            }
+        }
+    }
+    /* the depths the pose is built from: polished where a step ran, else as computed */
+    K1 = need > 0.0 ? k1 : l1;
+    K2 = need > 0.0 ? k2 : l2;
+    K3 = need > 0.0 ? k3 : l3;
 
     /* steps 6-7, op_pose_canonical: ex = X2 - X1, ey = (X3 - X2) / u, t = a X1; the orthonormality
      * test decides the slot's validity */
     for (s = 0; s < nslots; ++s) {
         for (l = 0; l < OP_LANES; ++l) {
-            const double L1 = k1[s][l], L2 = k2[s][l], L3 = k3[s][l], iu = inv_u[l], al = a[l];
+            const double L1 = K1[s][l], L2 = K2[s][l], L3 = K3[s][l], iu = inv_u[l], al = a[l];
             const double X0 = L1 * f[0][l], X1 = L1 * f[1][l], X2 = L1 * f[2][l];
             const double Y0 = L2 * f[3][l], Y1 = L2 * f[4][l], Y2 = L2 * f[5][l];
             const double ex0 = Y0 - X0, ex1 = Y1 - X1, ex2 = Y2 - X2;
