@@ -187,3 +187,96 @@ def test_lanes_core_builds_standalone_c99(tmp_path):
     for name in ("p3p_lanes.c", "p3p_lanes.h", "p3p_consts.h"):
         text = open(os.path.join(CORE, name)).read()
         assert "Python.h" not in text and "malloc" not in text
+
+
+HARNESS = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include "p3p.h"
+#include "p3p_lanes.h"
+/* argv[1]: M problems of 12 doubles (9 bearings, a, b, square); prints compared, mismatches, scalar */
+int main(int argc, char **argv)
+{
+    FILE *fi;
+    long M, m0, compared = 0, bad = 0, nscalar = 0;
+    static double buf[12 * 40000];
+    if (argc < 3 || !(fi = fopen(argv[1], "rb"))) return 2;
+    M = atol(argv[2]);
+    if (M > 40000 || fread(buf, sizeof(double), (size_t)(12 * M), fi) != (size_t)(12 * M)) return 3;
+    fclose(fi);
+    for (m0 = 0; m0 + OP_LANES <= M; m0 += OP_LANES) {
+        double f[9][OP_LANES], R[4][9][OP_LANES], t[4][3][OP_LANES], valid[4][OP_LANES];
+        op_orthogonal_geometry geo[OP_LANES];
+        const op_orthogonal_geometry *gp[OP_LANES];
+        int sq[OP_LANES], n[OP_LANES], sc[OP_LANES], l, k, s;
+        for (l = 0; l < OP_LANES; l++) {
+            const double *p = buf + 12 * (m0 + l);
+            for (k = 0; k < 9; k++) f[k][l] = p[k];
+            sq[l] = p[11] != 0.0;
+            op_orthogonal_geometry_init(&geo[l], p[9], sq[l] ? p[9] : p[10]);
+            gp[l] = &geo[l];
+        }
+        op_p3p_canonical_lanes((const double(*)[OP_LANES])f, gp, sq, R, t, valid, n, sc);
+        for (l = 0; l < OP_LANES; l++) {
+            const double *p = buf + 12 * (m0 + l);
+            double R1[36], t1[12];
+            int n1, j = 0, ok;
+            if (sc[l]) { nscalar++; continue; }
+            n1 = sq[l] ? op_p3p_kneip_square(p, p[9], R1, t1) : op_p3p_kneip_orthogonal(p, &geo[l], R1, t1);
+            ok = n1 == n[l];
+            for (s = 0; s < 4 && ok; s++) {
+                if (valid[s][l] != 1.0) continue;
+                for (k = 0; k < 9; k++) ok &= R[s][k][l] == R1[9 * j + k];
+                for (k = 0; k < 3; k++) ok &= t[s][k][l] == t1[3 * j + k];
+                j++;
+            }
+            compared++;
+            bad += !ok;
+        }
+    }
+    printf("%ld %ld %ld\n", compared, bad, nscalar);
+    return 0;
+}
+"""
+
+
+def _cpu_has(*flags):
+    try:
+        text = open("/proc/cpuinfo").read()
+    except OSError:
+        return False
+    return all(f" {f}" in text for f in flags)
+
+
+@pytest.mark.parametrize("flags", [
+    ["-DOP_NO_CLONES"],  # the baseline (SSE2) code, whatever this CPU has
+    ["-DOP_NO_CLONES", "-march=x86-64-v3"],  # the AVX2 code
+    ["-DOP_GN_TOL=0"],  # every candidate takes the Gauss-Newton path, in both solvers
+])
+def test_each_code_path_equals_the_one_problem_solver_in_c(tmp_path, flags):
+    """The lane routine and the one-problem solvers compiled together in a small C program, as
+    setup.py compiles them (-std=c99 -O2 -fno-math-errno), once per code path."""
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        pytest.skip("no C compiler")
+    if "-march=x86-64-v3" in flags and not _cpu_has("avx2", "fma", "bmi2"):
+        pytest.skip("CPU without x86-64-v3")
+    M = 12_000
+    rng = np.random.default_rng(41)
+    u = np.where(rng.random(M) < 0.5, 1.0, 3.0)
+    f = np.where((u == 1.0)[:, None, None], protocol.thesis_trials(M, 1.0, seed=42)["bearings"],
+                 protocol.thesis_trials(M, 3.0, seed=43)["bearings"])
+    square = (u == 1.0) & (rng.random(M) < 0.5)
+    data = np.concatenate([f.reshape(M, 9), np.ones((M, 1)), u[:, None], square[:, None]], axis=1)
+    data.astype(np.float64).tofile(tmp_path / "in.bin")
+    (tmp_path / "main.c").write_text(HARNESS)
+    exe = tmp_path / "harness"
+    res = subprocess.run([cc, "-std=c99", "-O2", "-fno-math-errno", "-Wall", "-Wextra", *flags, "-I", CORE,
+                          str(tmp_path / "main.c"), os.path.join(CORE, "p3p.c"), os.path.join(CORE, "p3p_lanes.c"),
+                          "-o", str(exe), "-lm"], capture_output=True, text=True)
+    if res.returncode != 0 and "-march" in " ".join(flags):
+        pytest.skip("compiler without -march=x86-64-v3: " + res.stderr[-200:])
+    assert res.returncode == 0, res.stderr
+    out = subprocess.run([str(exe), str(tmp_path / "in.bin"), str(M)], capture_output=True, text=True, check=True)
+    compared, bad, nscalar = map(int, out.stdout.split())
+    assert (compared, bad, nscalar) == (M, 0, 0)
