@@ -17,7 +17,8 @@ setup(
             sources=core_sources,
             include_dirs=["pipeline/core", numpy.get_include()],
             define_macros=[("NPY_NO_DEPRECATED_API", "NPY_1_7_API_VERSION")],
-            extra_compile_args=["-std=c99", "-O2", "-Wall", "-Wextra"],
+            # -fno-math-errno: lets the lane loops (lanes.h) use vector square roots; nothing reads errno
+            extra_compile_args=["-std=c99", "-O2", "-Wall", "-Wextra", "-fno-math-errno"],
         )
     ]
 )

@@ -1,0 +1,32 @@
+/*
+ * Lanes: OP_LANES independent problems (frames) solved side by side in one call, every quantity an
+ * array over the lanes, every lane loop straight-line (conditions are selects, never branches), so
+ * the compiler turns each loop into vector instructions (SSE2: two lanes per instruction, AVX2: four).
+ * Why: one frame of the pose stage is a chain of dependent square roots and divisions that leaves
+ * most of the core idle; four frames fill it.  Results are bit for bit those of the one-frame code:
+ * the same operations in the same order (ISO C99 does not contract a * b + c into an FMA), so the
+ * lanes are a faster schedule of the same arithmetic, not a second method.
+ *
+ * Vectorising sqrt needs -fno-math-errno (setup.py passes it); without it the code is still correct,
+ * only scalar.  On x86-64 with GCC or Clang, OP_LANES_CLONES builds a function twice (baseline SSE2 and
+ * x86-64-v3: AVX2, FMA) and picks one at load time from the CPU; elsewhere it is empty.
+ */
+#ifndef OP_LANES_H
+#define OP_LANES_H
+
+#define OP_LANES 4
+
+#if defined(__GNUC__) && defined(__x86_64__) && defined(__ELF__) && !defined(OP_NO_CLONES)
+#define OP_LANES_CLONES __attribute__((target_clones("arch=x86-64-v3", "default")))
+#else
+#define OP_LANES_CLONES
+#endif
+
+/* the steps inside a cloned function: always inlined, so that they are built for its target too */
+#if defined(__GNUC__)
+#define OP_LANES_INLINE inline __attribute__((always_inline))
+#else
+#define OP_LANES_INLINE inline
+#endif
+
+#endif

@@ -1,0 +1,24 @@
+/*
+ * The tailored P3P of p3p.h (op_p3p_kneip_orthogonal, op_p3p_kneip_square) for OP_LANES problems at
+ * once (see lanes.h).  Plain C99 plus the optional clone attribute; no allocation, no global state.
+ */
+#ifndef OP_P3P_LANES_H
+#define OP_P3P_LANES_H
+
+#include "lanes.h"
+#include "p3p.h"
+
+/* Lane l solves the canonical right-angle triple of geometry g[l] (square[l] != 0: the square solver,
+ * op_p3p_kneip_square with a = g[l]->a; g[l] then comes from op_orthogonal_geometry_init(g, a, a)) on
+ * the bearings f[k][l] (k = 3 * i + c: component c of bearing i, as f[9] of op_p3p_kneip_orthogonal).
+ * Candidate slot s of lane l is R[s][k][l] (k = 3 * r + c, row-major), t[s][c][l], accepted where
+ * valid[s][l] == 1.0 (else 0.0 and the slot's R, t are unspecified); n[l] = number of accepted slots.
+ * The accepted slots, in slot order, are bit for bit the candidates the one-problem solver returns,
+ * in its order.  scalar[l] = 1 marks a lane this routine did not solve (its bearings need the
+ * renormalisation path, or any other case it leaves to the one-problem solver): the caller runs
+ * op_p3p_kneip_orthogonal / _square there; its other outputs are then unspecified. */
+void op_p3p_canonical_lanes(const double f[9][OP_LANES], const op_orthogonal_geometry *const g[OP_LANES],
+                            const int square[OP_LANES], double R[4][9][OP_LANES], double t[4][3][OP_LANES],
+                            double valid[4][OP_LANES], int n[OP_LANES], int scalar[OP_LANES]);
+
+#endif
