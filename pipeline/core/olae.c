@@ -4,11 +4,9 @@
 
 #include <math.h>
 
-/* relative rank tests: collinear/coincident point sets and singular normal matrices */
-#define OLAE_COLLINEAR_TOL 1e-10
-#define OLAE_SINGULAR_TOL 1e-15
-/* |g|^2 above which the body frame is not trusted (theta > 120 degrees) */
-#define OLAE_GG_SWITCH 3.0
+#define OLAE_COLLINEAR_TOL OP_OLAE_COLLINEAR_TOL
+#define OLAE_SINGULAR_TOL OP_OLAE_SINGULAR_TOL
+#define OLAE_GG_SWITCH OP_OLAE_GG_SWITCH
 
 void op_olae_nan(double R[9], double t[3])
 {

@@ -34,6 +34,13 @@
 #ifndef OP_OLAE_H
 #define OP_OLAE_H
 
+/* relative rank tests: collinear/coincident point sets and singular normal matrices (here, not in olae.c:
+ * the pose stage's lanes repeat OLAE's tests) */
+#define OP_OLAE_COLLINEAR_TOL 1e-10
+#define OP_OLAE_SINGULAR_TOL 1e-15
+/* |g|^2 above which the body frame is not trusted (theta > 120 degrees) */
+#define OP_OLAE_GG_SWITCH 3.0
+
 /* the tailored form stores the target's centred points: at most this many */
 #define OP_OLAE_MAX_POINTS 16
 

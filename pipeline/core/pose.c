@@ -12,8 +12,7 @@
  * converged when the squared step (rotation rad^2 + translation^2 / (1 + |t|^2)) is below the tolerance */
 #define POSE_GN_COST_SLACK 1e-9
 #define POSE_GN_STEP2_TOL 1e-24
-/* object-space Newton step: skipped when its 3x3 rotation system has det <= this * trace^3 */
-#define POSE_NEWTON_SINGULAR_TOL 1e-18
+#define POSE_NEWTON_SINGULAR_TOL OP_POSE_NEWTON_SINGULAR_TOL
 
 int op_pose_target_init(op_pose_target *tg, const double *P, int n, const int *ijk, const double *a,
                         const double *b, const double *R_bc, const double *t_bc, int ntr)
@@ -261,7 +260,7 @@ static void refit_setup(const double *bs, int ns, refit_frame *F)
     F->adj[5] = A[0] * A[3] - A[1] * A[1];
     det = A[0] * F->adj[0] + A[1] * F->adj[1] + A[2] * F->adj[2];
     tr = A[0] + A[3] + A[5];
-    if (!(det > 1e-15 * tr * tr * tr)) return;
+    if (!(det > OP_POSE_REFIT_SINGULAR_TOL * tr * tr * tr)) return;
     F->inv = 1.0 / det;
     for (k = 0; k < 6; ++k) F->ai[k] = F->adj[k] * F->inv;
     F->ok = 1;
@@ -663,27 +662,19 @@ static void gauss_newton(const double *Ps, const double *bs, int ns, double R[9]
 /* the top OP_POSE_TRIPLE_TRIES (= 3) triples by score, ties in target order: (s, m) goes before (S, M) */
 #define POSE_BEFORE(s, m, S, M) ((s) > (S) || ((s) == (S) && (m) < (M)))
 
-int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned char *visible, int flags,
-                     double R[9], double t[3], int triple[3], int *n_candidates, double *residual_rad,
-                     double *residuals_rad)
+/* Steps 1-2 for one frame into P (see op_pose_frame).  Returns 1, or 0 if the frame fails (a seen bearing
+ * infinite or of norm < POSE_MIN_NORM, or fewer than 4 seen). */
+static inline int pose_prepare(const op_pose_target *tg, const double *f, const unsigned char *visible,
+                               op_pose_frame *P)
 {
-    double bn[3 * OP_POSE_MAX_POINTS];  /* normalised bearings, by emitter */
-    double bs[3 * OP_POSE_MAX_POINTS];  /* the same, packed over the seen emitters */
-    double Ps[3 * OP_POSE_MAX_POINTS];  /* body positions, packed likewise */
-    int idx[OP_POSE_MAX_POINTS];        /* seen emitters */
-    int n, i, k, a, nseen = 0, ntry, used = -1, ijk[3] = {-1, -1, -1};
-    unsigned smask = 0, exact = 0; /* seen emitters; the P3P triple's (on their bearings at the P3P pose) */
-    double R0[9], t0[3], Rn[9];
+    double *bn = P->bn, *bs = P->bs, *Ps = P->Ps;
+    int *idx = P->idx, *o = P->order;
+    const int n = tg->n;
+    int i, k, a, nseen = 0;
+    unsigned smask = 0;
     /* best three triples so far (score, index) */
     double s0 = -1.0, s1 = -1.0, s2 = -1.0;
-    int o[3] = {OP_POSE_MAX_TRIPLES, OP_POSE_MAX_TRIPLES, OP_POSE_MAX_TRIPLES};
-
-    *n_candidates = 0;
-    if (!tg || tg->n < 4) {
-        fail_out(0, R, t, triple, residual_rad, residuals_rad);
-        return 0;
-    }
-    n = tg->n;
+    o[0] = o[1] = o[2] = OP_POSE_MAX_TRIPLES;
     /* 1. seen emitters, normalised bearings */
     for (i = 0; i < n; ++i) {
         const double *fi = f + 3 * i;
@@ -691,10 +682,7 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
         if (visible && !visible[i]) continue;
         if (isnan(fi[0]) || isnan(fi[1]) || isnan(fi[2])) continue;
         nn = sqrt(fi[0] * fi[0] + fi[1] * fi[1] + fi[2] * fi[2]);
-        if (!(nn >= POSE_MIN_NORM) || !isfinite(nn)) {
-            fail_out(n, R, t, triple, residual_rad, residuals_rad);
-            return 0;
-        }
+        if (!(nn >= POSE_MIN_NORM) || !isfinite(nn)) return 0;
         nn = 1.0 / nn;
         for (k = 0; k < 3; ++k) {
             bn[3 * i + k] = bs[3 * nseen + k] = fi[k] * nn;
@@ -703,10 +691,9 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
         idx[nseen++] = i;
         smask |= 1u << i;
     }
-    if (nseen < 4) {
-        fail_out(n, R, t, triple, residual_rad, residuals_rad);
-        return 0;
-    }
+    P->nseen = nseen;
+    P->smask = smask;
+    if (nseen < 4) return 0;
     /* 2. best-conditioned seen triples: largest bearing-triangle area, ties in target order; only the
      *    triples whose right-angle vertex is seen are looked at */
     for (a = 0; a < nseen; ++a) {
@@ -739,7 +726,38 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
             }
         }
     }
-    ntry = (o[0] < OP_POSE_MAX_TRIPLES) + (o[1] < OP_POSE_MAX_TRIPLES) + (o[2] < OP_POSE_MAX_TRIPLES);
+    P->ntry = (o[0] < OP_POSE_MAX_TRIPLES) + (o[1] < OP_POSE_MAX_TRIPLES) + (o[2] < OP_POSE_MAX_TRIPLES);
+    return 1;
+}
+
+int op_pose_prepare(const op_pose_target *tg, const double *f, const unsigned char *visible, op_pose_frame *P)
+{
+    return pose_prepare(tg, f, visible, P);
+}
+
+int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned char *visible, int flags,
+                     double R[9], double t[3], int triple[3], int *n_candidates, double *residual_rad,
+                     double *residuals_rad)
+{
+    op_pose_frame PF;
+    const double *bn = PF.bn, *bs = PF.bs, *Ps = PF.Ps; /* bearings by emitter; bearings, points packed */
+    const int *idx = PF.idx, *o = PF.order;              /* seen emitters; triples to try */
+    int n, i, k, a, nseen, ntry, used = -1, ijk[3] = {-1, -1, -1};
+    unsigned exact = 0; /* the P3P triple's emitters (on their bearings at the P3P pose) */
+    double R0[9], t0[3], Rn[9];
+
+    *n_candidates = 0;
+    if (!tg || tg->n < 4) {
+        fail_out(0, R, t, triple, residual_rad, residuals_rad);
+        return 0;
+    }
+    n = tg->n;
+    if (!pose_prepare(tg, f, visible, &PF)) {
+        fail_out(n, R, t, triple, residual_rad, residuals_rad);
+        return 0;
+    }
+    nseen = PF.nseen;
+    ntry = PF.ntry;
     /* 3-4. tailored P3P on the triples in that order; candidate that best explains the others */
     for (k = 0; k < ntry && used < 0; ++k) {
         const op_pose_triple *T = &tg->tr[o[k]];

@@ -54,6 +54,10 @@
 #define OP_POSE_MAX_TRIPLES 64
 #define OP_POSE_TRIPLE_TRIES 3
 #define OP_POSE_GN_MAX_ITER 10
+/* object-space Newton step: skipped when its 3x3 rotation system has det <= this * trace^3; the
+ * translation refit likewise (here, not in pose.c: the lanes of pose_lanes.c repeat the tests) */
+#define OP_POSE_NEWTON_SINGULAR_TOL 1e-18
+#define OP_POSE_REFIT_SINGULAR_TOL 1e-15
 /* flags of op_estimate_pose */
 #define OP_POSE_GAUSS_NEWTON 1
 /* a second OLAE hand-off pass, placing the points from the first pass's pose (step 5) */
@@ -84,6 +88,21 @@ typedef struct {
     unsigned vmask[OP_POSE_MAX_TRIPLES];  /* tmask[vtri[q]]: the per-vertex scan reads one array */
     op_pose_triple tr[OP_POSE_MAX_TRIPLES];
 } op_pose_target;
+
+/* Steps 1-2 of one frame, shared by op_estimate_pose and the lanes (pose_lanes.c). */
+typedef struct {
+    int nseen;                        /* seen emitters */
+    int idx[OP_POSE_MAX_POINTS];      /* their indices, in target order */
+    unsigned smask;                   /* sum of 1 << idx */
+    int ntry;                         /* right-angle triples to try (0..OP_POSE_TRIPLE_TRIES) */
+    int order[OP_POSE_TRIPLE_TRIES];  /* their indices in tr[], best first */
+    double bn[3 * OP_POSE_MAX_POINTS]; /* normalised bearings, by emitter (rows of unseen ones unset) */
+    double bs[3 * OP_POSE_MAX_POINTS]; /* the same, packed over the seen emitters */
+    double Ps[3 * OP_POSE_MAX_POINTS]; /* body positions, packed likewise */
+} op_pose_frame;
+
+/* Returns 1, or 0 if the frame fails at step 1 (a seen bearing infinite or ~0, or fewer than 4 seen). */
+int op_pose_prepare(const op_pose_target *tg, const double *f, const unsigned char *visible, op_pose_frame *P);
 
 /* P (3n), n in 4..OP_POSE_MAX_POINTS; ijk (3 ntr) ints, a, b (ntr), R_bc (9 ntr), t_bc (3 ntr).
  * Triples beyond OP_POSE_MAX_TRIPLES are dropped.  Returns 1, or 0 if unusable. */
