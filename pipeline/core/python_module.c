@@ -406,6 +406,7 @@ fail:
 
 /* ----- pose stage (pipeline/solve.py) ----- */
 #include "pose.h"
+#include "pose_lanes.h"
 
 PyDoc_STRVAR(core_pose_target_init_doc,
 "pose_target_init(P (N,3), ijk (T,3) intc, a (T,), b (T,), R_bc (T,3,3), t_bc (T,3)) -> float64 array\n\n"
@@ -543,12 +544,13 @@ static PyObject *core_estimate_pose(PyObject *self, PyObject *const *args, Py_ss
         double *res = (double *)PyArray_DATA(out[5]), *resv = (double *)PyArray_DATA(out[6]);
         const int n = tg->n;
         npy_intp m;
+        /* a batch goes through the lanes (pose_lanes.h), results bit for bit those of op_estimate_pose */
         if (M > 64) {
             Py_BEGIN_ALLOW_THREADS
-            for (m = 0; m < M; m++)
-                ok[m] = (npy_bool)op_estimate_pose(tg, f + 3 * n * m, v ? v + n * m : NULL, flags, R + 9 * m,
-                                                   t + 3 * m, tri + 3 * m, nc + m, res + m, resv + n * m);
+            op_estimate_pose_batch(tg, f, v, (long)M, flags, R, t, tri, nc, res, resv, ok);
             Py_END_ALLOW_THREADS
+        } else if (M > 1) {
+            op_estimate_pose_batch(tg, f, v, (long)M, flags, R, t, tri, nc, res, resv, ok);
         } else {
             for (m = 0; m < M; m++)
                 ok[m] = (npy_bool)op_estimate_pose(tg, f + 3 * n * m, v ? v + n * m : NULL, flags, R + 9 * m,
@@ -833,17 +835,22 @@ PyDoc_STRVAR(bench_pose_doc,
 "target: the blob of pose_target_init; bearings (M, N, 3) float64; visible\n"
 "(M, N) uint8; flags as estimate_pose (1 = Gauss-Newton, 2, 4).  Runs\n"
 "op_estimate_pose over the M frames `reps` times per round; ns per frame,\n"
-"shape (2, rounds): [0] CLOCK_MONOTONIC, [1] CLOCK_THREAD_CPUTIME_ID.");
+"shape (2, rounds): [0] CLOCK_MONOTONIC, [1] CLOCK_THREAD_CPUTIME_ID.\n"
+"batch (default 1): the frames go through op_estimate_pose_batch (lanes);\n"
+"0: one op_estimate_pose call per frame.");
 
 static PyObject *bench_pose(PyObject *self, PyObject *args)
 {
     PyObject *to, *fo, *vo;
-    int flags;
+    int flags, batch = 1;
     Py_ssize_t reps, rounds;
     PyArrayObject *fa = NULL, *va = NULL, *out = NULL;
+    double *bR = NULL;
+    int *bi = NULL;
+    unsigned char *bok = NULL;
     const op_pose_target *tg;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OOOinn", &to, &fo, &vo, &flags, &reps, &rounds)) return NULL;
+    if (!PyArg_ParseTuple(args, "OOOinn|p", &to, &fo, &vo, &flags, &reps, &rounds, &batch)) return NULL;
     if (reps < 1 || rounds < 1) {
         PyErr_SetString(PyExc_ValueError, "reps and rounds must be >= 1");
         return NULL;
@@ -883,6 +890,14 @@ static PyObject *bench_pose(PyObject *self, PyObject *args)
         out = (PyArrayObject *)PyArray_SimpleNew(2, dims, NPY_DOUBLE);
         if (!out) goto fail;
         res = (double *)PyArray_DATA(out);
+        /* the batch's outputs, as estimate_pose's binding allocates them (outside the timed loop) */
+        bR = PyMem_Malloc((size_t)M * (9 + 3 + 1 + N) * sizeof(double));
+        bi = PyMem_Malloc((size_t)M * 4 * sizeof(int));
+        bok = PyMem_Malloc((size_t)M);
+        if (!bR || !bi || !bok) {
+            PyErr_NoMemory();
+            goto fail;
+        }
         Py_BEGIN_ALLOW_THREADS
         for (r = 0; r < rounds; r++) {
             double R[9], t[3], rms, resid[OP_POSE_MAX_POINTS], t0, t1, c0, c1;
@@ -891,24 +906,40 @@ static PyObject *bench_pose(PyObject *self, PyObject *args)
             Py_ssize_t rep;
             c0 = op_bench_cpu_ns();
             t0 = op_bench_now_ns();
-            for (rep = 0; rep < reps; rep++)
+            for (rep = 0; rep < reps; rep++) {
+                if (batch) {
+                    op_estimate_pose_batch(tg, f, vis, (long)M, flags, bR, bR + 9 * M, bi, bi + 3 * M,
+                                           bR + 12 * M, bR + 13 * M, bok);
+                    for (m = 0; m < M; m++) {
+                        chk += bok[m];
+                        if (bok[m]) chk += bR[9 * M + 3 * m + 2];
+                    }
+                    continue;
+                }
                 for (m = 0; m < M; m++) {
                     int ok = op_estimate_pose(tg, f + 3 * N * m, vis + N * m, flags, R, t, triple, &ncand,
                                               &rms, resid);
                     chk += ok;
                     if (ok) chk += t[2];
                 }
+            }
             t1 = op_bench_now_ns();
             c1 = op_bench_cpu_ns();
             res[r] = (t1 - t0) / ((double)M * (double)reps);
             res[rounds + r] = (c1 - c0) / ((double)M * (double)reps);
         }
         Py_END_ALLOW_THREADS
+        PyMem_Free(bR);
+        PyMem_Free(bi);
+        PyMem_Free(bok);
         Py_DECREF(fa);
         Py_DECREF(va);
         return Py_BuildValue("Nd", (PyObject *)out, chk);
     }
 fail:
+    PyMem_Free(bR);
+    PyMem_Free(bi);
+    PyMem_Free(bok);
     Py_XDECREF(fa);
     Py_XDECREF(va);
     Py_XDECREF(out);
