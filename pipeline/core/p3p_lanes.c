@@ -13,11 +13,15 @@
  *  - p3p.c's branches become selects: both sides are computed for every lane (a side the scalar
  *    code would not have taken may produce inf or NaN; it is discarded, never used);
  *  - p3p.c's early returns and compaction of candidates become validity masks: the quartic's
- *    roots live in four fixed slots in the scalar order of appending (b1 - sq, b1 + sq from the
- *    first quadratic, b2 - sq, b2 + sq from the second), and a slot stays valid through the depths,
- *    the polish and the pose test exactly when the scalar code keeps that candidate.  The scalar
- *    compaction never reorders (it only drops), so the valid slots, in slot order, are the scalar
- *    results in its order;
+ *    roots live in four fixed slots holding p3p.c's list of real roots in its order (b1 -+ sq1 if
+ *    the first quadratic has real roots, then b2 -+ sq2 if the second has): slots 0, 1 its first
+ *    two entries, slots 2, 3 the last two of a four-root list.  A slot stays valid through the
+ *    depths, the polish and the pose test exactly when the scalar code keeps that candidate; the
+ *    scalar compaction never reorders (it only drops), so the valid slots, in slot order, are the
+ *    scalar results in its order;
+ *  - work the scalar code skips for every lane of the group is skipped too, by a branch on the
+ *    whole group, outside the lane loops: slots 2, 3 when no lane has four real roots (the usual
+ *    case), the Gauss-Newton step when every valid candidate already converged;
  *  - two pieces stay scalar: the bit estimate of the cube root (a 64-bit integer division by 3:
  *    no packed form in SSE2/AVX2) and the trigonometric resolvent (acos/cos, three real roots of the
  *    resolvent: a minority of problems), run only for the lanes that need it;
@@ -36,7 +40,12 @@
  * Nothing here reads the floating-point exception flags, and the flag changes no value (rounding,
  * contraction and association rules are untouched), so it is lifted for this file only. */
 #if defined(__GNUC__) && !defined(__clang__)
-#pragma GCC optimize("no-trapping-math")
+#pragma GCC optimize("no-trapping-math", "fp-contract=off")
+#endif
+/* no a * b + c -> fma in the AVX2 clone (ISO C's default under GCC's -std=c99; Clang contracts within
+ * an expression unless told): p3p.c's baseline code rounds the product */
+#if defined(__clang__)
+#pragma STDC FP_CONTRACT OFF
 #endif
 
 #if OP_QUARTIC_NEWTON != 0 || OP_CUBIC_NEWTON != 1
