@@ -239,6 +239,15 @@ void op_p3p_canonical_lanes(const double f[restrict 9][OP_LANES], const op_ortho
         valid[2][l] = valid[3][l] = 0.0;
     }
     nslots = any4 > 0.0 ? 4 : 2;
+    /* skipped slots are invalid; their R, t are zeroed rather than left as whatever the caller's
+     * memory held (a caller that selects by valid still reads them: no stale NaN or subnormal) */
+    for (s = nslots; s < 4; ++s) {
+        int k;
+        for (k = 0; k < 9; ++k)
+            for (l = 0; l < OP_LANES; ++l) R[s][k][l] = 0.0;
+        for (k = 0; k < 3; ++k)
+            for (l = 0; l < OP_LANES; ++l) t[s][k][l] = 0.0;
+    }
 
     /* step 4, op_depths with canonical = 1, p1 = d12 = 1, p2 = u (as op_candidates_canonical) */
     for (s = 0; s < nslots; ++s) {
