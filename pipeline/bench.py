@@ -487,6 +487,15 @@ def run_time(cfg: Config, prog: Progress) -> dict:
         prog.step(f"time P3P u={u}: 100 problems", 8)
         res_u["batch"], _ = _time_p3p_c(f[:cfg.batch], P[:cfg.batch], u, 1, cfg.rounds, variants)
         res_u["batch"]["size"] = cfg.batch
+        # the tailored solver four problems at a time (op_p3p_canonical_lanes), alternated with one at a time
+        from . import _core
+        lanes = {}
+        for sq in ((False, True) if u == 1 else (False,)):
+            name = "kneip_square" if sq else "kneip_orthogonal"
+            ns, _ = _core.bench_p3p_lanes(f[:cfg.batch], 1.0, float(u), sq, 1, int(cfg.rounds))
+            lanes[name] = _clock_stats(ns[0, :, 0], ns[1, :, 0])
+            lanes[name + ", 4 lanes"] = _clock_stats(ns[0, :, 1], ns[1, :, 1])
+        res_u["lanes"] = lanes
         prog.step(f"time P3P u={u}: batch", 2)
         out["p3p"][str(u)] = res_u
     # per call from Python, and a batch call from Python
@@ -630,6 +639,19 @@ def time_tables(t: dict, md: bool = False) -> str:
         parts.append("P3P, timed in C (% reduction: normalized vs kneip; tailored vs normalized)\n"
                      if not md else "**P3P, timed in C** (% reduction: normalized vs kneip; tailored vs normalized)\n")
         parts.append(tab(headers, rows))
+    rows = []
+    for u in ("3", "1"):
+        ln = t["p3p"].get(u, {}).get("lanes") or {}
+        for v in ("kneip_orthogonal", "kneip_square"):
+            if v in ln and v + ", 4 lanes" in ln:
+                one, four = ln[v], ln[v + ", 4 lanes"]
+                rows.append([u, v, _fmt(one["ns"], ".1f"), _fmt(four["ns"], ".1f"), _fmt(one["cpu_ns"], ".1f"),
+                             _fmt(four["cpu_ns"], ".1f"), _fmt(four["cpu_ns"] / one["cpu_ns"], ".2f")])
+    if rows:
+        parts.append("\nTailored P3P on a batch, one problem at a time vs four side by side in lanes "
+                     "(op_p3p_canonical_lanes: the same candidates bit for bit), ns per problem\n")
+        parts.append(tab(["u", "solver", "one ns", "lanes ns", "one cpu ns", "lanes cpu ns", "lanes / one (cpu)"],
+                         rows))
     rows = []
     for label, res in t["olae"].items():
         for mode in ("one_problem", "100_problems"):
@@ -1168,11 +1190,16 @@ def run_pose(cfg: Config, prog: Progress) -> dict:
                 row[label + " median pos"] = float(np.nanmedian(e["pos"]))
                 m = min(b.shape[0], 1000)
                 reps = max(1, cfg.pose_frames // m)
-                ns, _ = _core.bench_pose(_target_blob(target), np.ascontiguousarray(b[:m]),
-                                         np.ascontiguousarray(vis[:m], dtype=np.uint8), flag,
-                                         reps, cfg.rounds)
-                row[label + " C loop ns/frame"] = float(ns[0].min())
-                row[label + " C loop cpu ns/frame"] = float(ns[1].min())
+                # the batch (four frames at a time in lanes) and one op_estimate_pose call per frame, alternated
+                bb, vv = np.ascontiguousarray(b[:m]), np.ascontiguousarray(vis[:m], dtype=np.uint8)
+                runs = {True: [], False: []}
+                for _ in range(2):
+                    for batch in (True, False):
+                        runs[batch].append(_core.bench_pose(_target_blob(target), bb, vv, flag, reps, cfg.rounds,
+                                                            batch)[0])
+                row[label + " C loop ns/frame"] = float(min(r[0].min() for r in runs[True]))
+                row[label + " C loop cpu ns/frame"] = float(min(r[1].min() for r in runs[True]))
+                row[label + " C one frame per call cpu ns/frame"] = float(min(r[1].min() for r in runs[False]))
         idx = np.flatnonzero(vis[0])
         obj = np.ascontiguousarray(P[idx])
         img = np.ascontiguousarray(uv[0, idx])
@@ -1214,8 +1241,10 @@ def pose_table(ps: dict, md: bool = False) -> str:
     if r4 and "estimate_pose C loop ns/frame" in r4:
         c, call = r4["estimate_pose C loop cpu ns/frame"], r4["estimate_pose per call ns"]
         c_max, call_max = TARGETS["estimate_pose_4_batch_ns_max"], TARGETS["estimate_pose_call_ns_max"]
-        note += (f"\n\nestimate_pose, 4 visible: {c:.0f} ns/frame in a C loop, thread CPU time (target <= "
-                 f"{c_max:.0f}: {'met' if c <= c_max else 'NOT met'}), {call / 1000:.1f} us per call from Python "
+        one = r4.get("estimate_pose C one frame per call cpu ns/frame", float("nan"))
+        note += (f"\n\nestimate_pose, 4 visible: {c:.0f} ns/frame in a C batch, thread CPU time (target <= "
+                 f"{c_max:.0f}: {'met' if c <= c_max else 'NOT met'}; frames four at a time in lanes, {one:.0f} ns "
+                 f"with one op_estimate_pose call per frame), {call / 1000:.1f} us per call from Python "
                  f"(target <= {call_max / 1000:.0f}: {'met' if call <= call_max else 'NOT met'})")
     return (_md_table if md else _table)(heads, rows) + note
 
