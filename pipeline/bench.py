@@ -1088,8 +1088,8 @@ def noise_tables(nz: dict, cfg_head_range: float, cfg_head_sigma: float, md: boo
         for msg, cnt in s.get("opencv_errors", {}).items():
             notes.append(f"{m}: {cnt} estimates refused: {msg}")
     notes.append("us/call (Python): median wall time of one call from Python, per case (cache-cold: the calls "
-                 "alternate between methods). us/estimate (C loop): op_estimate_pose over all the study's frames "
-                 "in a C loop. 'P3P + 4th point' is NumPy glue around the C P3P (pipeline.bench.p3p_only), so "
+                 "alternate between methods). us/estimate (C loop): all the study's frames through "
+                 "op_estimate_pose_batch (runs of equal visible counts four at a time in lanes). 'P3P + 4th point' is NumPy glue around the C P3P (pipeline.bench.p3p_only), so "
                  "its time is not comparable.")
     parts.append("\n" + "\n".join(("- " if md else "") + n for n in notes))
     g = nz.get("gn_vs_olae")
