@@ -28,7 +28,7 @@ static int spans_plane(const double S[9])
  * R = Cayley(g).  Returns |g|^2 (inf if the normal matrix is singular or anything non-finite). */
 static double crp_solve(const double S[9], const double rhs[3], double Rout[9])
 {
-    double g[3], trS, m00, m01, m02, m11, m12, m22, det, gg, inv, gx, gy, gz;
+    double g[3], trS, m00, m01, m02, m11, m12, m22, det, gg;
     trS = S[0] + S[4] + S[8];
     /* H^T H = sum |s|^2 I - s s^T (symmetric: the upper triangle m..) */
     m00 = trS - S[0];
@@ -42,20 +42,7 @@ static double crp_solve(const double S[9], const double rhs[3], double Rout[9])
     if (det == 0.0 || !isfinite(det)) return INFINITY;
     gg = g[0] * g[0] + g[1] * g[1] + g[2] * g[2];
     if (!isfinite(gg)) return INFINITY;
-    /* Cayley: (I + G)^-1 (I - G) = ((1 - g.g) I + 2 g g^T - 2 [g]x) / (1 + g.g) */
-    inv = 1.0 / (1.0 + gg);
-    gx = g[0];
-    gy = g[1];
-    gz = g[2];
-    Rout[0] = (1.0 - gg + 2.0 * gx * gx) * inv;
-    Rout[1] = (2.0 * gx * gy + 2.0 * gz) * inv;
-    Rout[2] = (2.0 * gx * gz - 2.0 * gy) * inv;
-    Rout[3] = (2.0 * gy * gx - 2.0 * gz) * inv;
-    Rout[4] = (1.0 - gg + 2.0 * gy * gy) * inv;
-    Rout[5] = (2.0 * gy * gz + 2.0 * gx) * inv;
-    Rout[6] = (2.0 * gz * gx + 2.0 * gy) * inv;
-    Rout[7] = (2.0 * gz * gy - 2.0 * gx) * inv;
-    Rout[8] = (1.0 - gg + 2.0 * gz * gz) * inv;
+    cayley_crp(g[0], g[1], g[2], gg, Rout);
     return gg;
 }
 

@@ -316,7 +316,7 @@ static int newton_step(const refit_frame *restrict F, const double *restrict q, 
     double scc00 = 0, scc01 = 0, scc02 = 0, scc11 = 0, scc12 = 0, scc22 = 0;
     double k00 = 0, k01 = 0, k02 = 0, k10 = 0, k11 = 0, k12 = 0, k20 = 0, k21 = 0, k22 = 0;
     double Z[9], S00, S01, S02, S11, S12, S22, zg0, zg1, zg2, rw[3], w[3];
-    double w0, w1, w2, d0, d1, d2, wc[3], dc[3], Rn[9], g2, ic, gx, gy, gz, Q[9], ty;
+    double w0, w1, w2, d0, d1, d2, wc[3], dc[3], Rn[9], g2, Q[9], ty;
     double y00 = 0, y01 = 0, y02 = 0, y11 = 0, y12 = 0, y22 = 0;
     const double *E = F->E, *a = F->ai;
     int i, r;
@@ -419,22 +419,7 @@ static int newton_step(const refit_frame *restrict F, const double *restrict q, 
         wc[r] = E[r] * w0 + E[3 + r] * w1 + E[6 + r] * w2;
         dc[r] = E[r] * d0 + E[3 + r] * d1 + E[6 + r] * d2;
     }
-    /* Cayley rotation with g = w / 2 (angle 2 atan(|w| / 2) = |w| - |w|^3 / 12 ...): ((1 - g.g) I + 2 g g^T
-     * + 2 [g]x) / (1 + g.g), a rotation however large w is */
-    gx = 0.5 * wc[0];
-    gy = 0.5 * wc[1];
-    gz = 0.5 * wc[2];
-    g2 = gx * gx + gy * gy + gz * gz;
-    ic = 1.0 / (1.0 + g2);
-    Q[0] = (1.0 - g2 + 2.0 * gx * gx) * ic;
-    Q[1] = 2.0 * (gx * gy - gz) * ic;
-    Q[2] = 2.0 * (gx * gz + gy) * ic;
-    Q[3] = 2.0 * (gx * gy + gz) * ic;
-    Q[4] = (1.0 - g2 + 2.0 * gy * gy) * ic;
-    Q[5] = 2.0 * (gy * gz - gx) * ic;
-    Q[6] = 2.0 * (gx * gz - gy) * ic;
-    Q[7] = 2.0 * (gy * gz + gx) * ic;
-    Q[8] = (1.0 - g2 + 2.0 * gz * gz) * ic;
+    g2 = cayley_step(0.5 * wc[0], 0.5 * wc[1], 0.5 * wc[2], Q);
     mat3_mul(Q, R, Rn);
     {
         double tn[3];

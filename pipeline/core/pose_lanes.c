@@ -27,6 +27,7 @@
 
 #include "olae.h"
 #include "p3p_lanes.h"
+#include "sym3.h"
 
 #define L OP_LANES
 #define LANE for (l = 0; l < L; ++l)
@@ -335,31 +336,19 @@ static OP_LANES_INLINE void lanes_olae_pass(const lanes_group *G, double R0[9][L
         const double S0 = A0 + B[0][l] + 2.0 * C0, S4 = A4 + B[3][l] + 2.0 * C4, S8 = A8 + B[5][l] + 2.0 * C8;
         const double S1 = A1 + B[1][l] + C1 + C3, S2 = A2 + B[2][l] + C2 + C6, S5 = A5 + B[4][l] + C5 + C7;
         const double r0 = 2.0 * (C5 - C7), r1 = 2.0 * (C6 - C2), r2 = 2.0 * (C1 - C3);
-        /* crp_solve: H^T H = tr(S) I - S, solved by sym3_solve's adjugate */
+        /* crp_solve: H^T H = tr(S) I - S, solved by its adjugate, then the Cayley rotation */
         const double trS = S0 + S4 + S8;
-        const double m00 = trS - S0, m11 = trS - S4, m22 = trS - S8, m01 = -S1, m02 = -S2, m12 = -S5;
-        const double a00 = m11 * m22 - m12 * m12, a01 = m02 * m12 - m01 * m22, a02 = m01 * m12 - m02 * m11;
-        const double a11 = m00 * m22 - m02 * m02, a12 = m01 * m02 - m00 * m12, a22 = m00 * m11 - m01 * m01;
-        const double det = m00 * a00 + m01 * a01 + m02 * a02, tr = m00 + m11 + m22;
-        const double id = 1.0 / det;
-        const double gx = (a00 * r0 + a01 * r1 + a02 * r2) * id;
-        const double gy = (a01 * r0 + a11 * r1 + a12 * r2) * id;
-        const double gz = (a02 * r0 + a12 * r1 + a22 * r2) * id;
-        const double gg = gx * gx + gy * gy + gz * gz;
-        const double ic = 1.0 / (1.0 + gg);
+        double g[3], tr;
+        const double det = sym3_adjugate_solve(trS - S0, -S1, -S2, trS - S4, -S5, trS - S8, r0, r1, r2, &tr, g);
+        const double gg = g[0] * g[0] + g[1] * g[1] + g[2] * g[2];
         fb[l] |= !spans_plane_1(A0, A1, A2, A1, A4, A5, A2, A5, A8);
         /* singular, non-finite (gg <= 3 fails for NaN) or beyond the body frame's range: olae.c would
          * try the turned frames */
         fb[l] |= !(det > OP_OLAE_SINGULAR_TOL * tr * tr * tr) | !(det - det == 0.0) | !(gg <= OP_OLAE_GG_SWITCH);
-        Rp[0][l] = (1.0 - gg + 2.0 * gx * gx) * ic;
-        Rp[1][l] = (2.0 * gx * gy + 2.0 * gz) * ic;
-        Rp[2][l] = (2.0 * gx * gz - 2.0 * gy) * ic;
-        Rp[3][l] = (2.0 * gy * gx - 2.0 * gz) * ic;
-        Rp[4][l] = (1.0 - gg + 2.0 * gy * gy) * ic;
-        Rp[5][l] = (2.0 * gy * gz + 2.0 * gx) * ic;
-        Rp[6][l] = (2.0 * gz * gx + 2.0 * gy) * ic;
-        Rp[7][l] = (2.0 * gz * gy - 2.0 * gx) * ic;
-        Rp[8][l] = (1.0 - gg + 2.0 * gz * gz) * ic;
+        double Rl[9];
+        int k2;
+        cayley_crp(g[0], g[1], g[2], gg, Rl);
+        for (k2 = 0; k2 < 9; ++k2) Rp[k2][l] = Rl[k2];
     }
     lanes_mat3_mul(R0, Rp, Rn);
 }
@@ -465,37 +454,19 @@ static OP_LANES_INLINE void lanes_newton_step(const lanes_group *G, lanes_refit 
         const double rw0 = -gw[0][l] + (k00 * zg0 + k01 * zg1 + k02 * zg2);
         const double rw1 = -gw[1][l] + (k10 * zg0 + k11 * zg1 + k12 * zg2);
         const double rw2 = -gw[2][l] + (k20 * zg0 + k21 * zg1 + k22 * zg2);
-        /* sym3_solve */
-        const double b00 = S11 * S22 - S12 * S12, b01 = S02 * S12 - S01 * S22, b02 = S01 * S12 - S02 * S11;
-        const double b11 = S00 * S22 - S02 * S02, b12 = S01 * S02 - S00 * S12, b22 = S00 * S11 - S01 * S01;
-        const double det = S00 * b00 + S01 * b01 + S02 * b02, tr = S00 + S11 + S22;
-        const double id = 1.0 / det;
-        const double w0 = (b00 * rw0 + b01 * rw1 + b02 * rw2) * id;
-        const double w1 = (b01 * rw0 + b11 * rw1 + b12 * rw2) * id;
-        const double w2 = (b02 * rw0 + b12 * rw1 + b22 * rw2) * id;
+        double w[3], tr;
+        const double det = sym3_adjugate_solve(S00, S01, S02, S11, S12, S22, rw0, rw1, rw2, &tr, w);
+        const double w0 = w[0], w1 = w[1], w2 = w[2];
         const double d0 = -(zg0 + Z0 * w0 + Z1 * w1 + Z2 * w2);
         const double d1 = -(zg1 + Z3 * w0 + Z4 * w1 + Z5 * w2);
         const double d2 = -(zg2 + Z6 * w0 + Z7 * w1 + Z8 * w2);
-        double wc[3], dc[3], gx, gy, gz, g2, ic, Q[9], Rn[9];
+        double wc[3], dc[3], g2, Q[9], Rn[9];
         fb[l] |= !(det > OP_POSE_NEWTON_SINGULAR_TOL * tr * tr * tr);
         for (r = 0; r < 3; ++r) {
             wc[r] = F->E[r][l] * w0 + F->E[3 + r][l] * w1 + F->E[6 + r][l] * w2;
             dc[r] = F->E[r][l] * d0 + F->E[3 + r][l] * d1 + F->E[6 + r][l] * d2;
         }
-        gx = 0.5 * wc[0];
-        gy = 0.5 * wc[1];
-        gz = 0.5 * wc[2];
-        g2 = gx * gx + gy * gy + gz * gz;
-        ic = 1.0 / (1.0 + g2);
-        Q[0] = (1.0 - g2 + 2.0 * gx * gx) * ic;
-        Q[1] = 2.0 * (gx * gy - gz) * ic;
-        Q[2] = 2.0 * (gx * gz + gy) * ic;
-        Q[3] = 2.0 * (gx * gy + gz) * ic;
-        Q[4] = (1.0 - g2 + 2.0 * gy * gy) * ic;
-        Q[5] = 2.0 * (gy * gz - gx) * ic;
-        Q[6] = 2.0 * (gx * gz - gy) * ic;
-        Q[7] = 2.0 * (gy * gz + gx) * ic;
-        Q[8] = (1.0 - g2 + 2.0 * gz * gz) * ic;
+        g2 = cayley_step(0.5 * wc[0], 0.5 * wc[1], 0.5 * wc[2], Q);
         for (r = 0; r < 3; ++r) {
             const double q0 = Q[3 * r], q1 = Q[3 * r + 1], q2 = Q[3 * r + 2];
             Rn[3 * r] = q0 * R[0][l] + q1 * R[3][l] + q2 * R[6][l];
