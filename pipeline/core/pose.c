@@ -717,7 +717,7 @@ static inline int pose_prepare(const op_pose_target *tg, const double *f, const 
 
 int op_pose_prepare(const op_pose_target *tg, const double *f, const unsigned char *visible, op_pose_frame *P)
 {
-    return pose_prepare(tg, f, visible, P);
+    return P->ok = pose_prepare(tg, f, visible, P);
 }
 
 int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned char *visible, int flags,
@@ -725,24 +725,32 @@ int op_estimate_pose(const op_pose_target *tg, const double *f, const unsigned c
                      double *residuals_rad)
 {
     op_pose_frame PF;
-    const double *bn = PF.bn, *bs = PF.bs, *Ps = PF.Ps; /* bearings by emitter; bearings, points packed */
-    const int *idx = PF.idx, *o = PF.order;              /* seen emitters; triples to try */
-    int n, i, k, a, nseen, ntry, used = -1, ijk[3] = {-1, -1, -1};
+    if (!tg || tg->n < 4) {
+        *n_candidates = 0;
+        fail_out(0, R, t, triple, residual_rad, residuals_rad);
+        return 0;
+    }
+    PF.ok = pose_prepare(tg, f, visible, &PF);
+    return op_estimate_pose_prepared(tg, &PF, flags, R, t, triple, n_candidates, residual_rad, residuals_rad);
+}
+
+int op_estimate_pose_prepared(const op_pose_target *tg, const op_pose_frame *pf, int flags, double R[9], double t[3],
+                              int triple[3], int *n_candidates, double *residual_rad, double *residuals_rad)
+{
+    const double *bn = pf->bn, *bs = pf->bs, *Ps = pf->Ps; /* bearings by emitter; bearings, points packed */
+    const int *idx = pf->idx, *o = pf->order;              /* seen emitters; triples to try */
+    const int n = tg->n;
+    int i, k, a, nseen, ntry, used = -1, ijk[3] = {-1, -1, -1};
     unsigned exact = 0; /* the P3P triple's emitters (on their bearings at the P3P pose) */
     double R0[9], t0[3], Rn[9];
 
     *n_candidates = 0;
-    if (!tg || tg->n < 4) {
-        fail_out(0, R, t, triple, residual_rad, residuals_rad);
-        return 0;
-    }
-    n = tg->n;
-    if (!pose_prepare(tg, f, visible, &PF)) {
+    if (!pf->ok) {
         fail_out(n, R, t, triple, residual_rad, residuals_rad);
         return 0;
     }
-    nseen = PF.nseen;
-    ntry = PF.ntry;
+    nseen = pf->nseen;
+    ntry = pf->ntry;
     /* 3-4. tailored P3P on the triples in that order; candidate that best explains the others */
     for (k = 0; k < ntry && used < 0; ++k) {
         const op_pose_triple *T = &tg->tr[o[k]];

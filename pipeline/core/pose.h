@@ -91,6 +91,7 @@ typedef struct {
 
 /* Steps 1-2 of one frame, shared by op_estimate_pose and the lanes (pose_lanes.c). */
 typedef struct {
+    int ok;                           /* op_pose_prepare's result */
     int nseen;                        /* seen emitters */
     int idx[OP_POSE_MAX_POINTS];      /* their indices, in target order */
     unsigned smask;                   /* sum of 1 << idx */
@@ -101,8 +102,13 @@ typedef struct {
     double Ps[3 * OP_POSE_MAX_POINTS]; /* body positions, packed likewise */
 } op_pose_frame;
 
-/* Returns 1, or 0 if the frame fails at step 1 (a seen bearing infinite or ~0, or fewer than 4 seen). */
+/* Returns (and stores in P->ok) 1, or 0 if the frame fails at step 1 (a seen bearing infinite or ~0, or
+ * fewer than 4 seen).  tg must be a usable target (op_pose_target_init returned 1). */
 int op_pose_prepare(const op_pose_target *tg, const double *f, const unsigned char *visible, op_pose_frame *P);
+
+/* Steps 3-7 of op_estimate_pose for a frame prepared by op_pose_prepare (a failed one fails here). */
+int op_estimate_pose_prepared(const op_pose_target *tg, const op_pose_frame *pf, int flags, double R[9], double t[3],
+                              int triple[3], int *n_candidates, double *residual_rad, double *residuals_rad);
 
 /* P (3n), n in 4..OP_POSE_MAX_POINTS; ijk (3 ntr) ints, a, b (ntr), R_bc (9 ntr), t_bc (3 ntr).
  * Triples beyond OP_POSE_MAX_TRIPLES are dropped.  Returns 1, or 0 if unusable. */

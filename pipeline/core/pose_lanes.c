@@ -596,21 +596,17 @@ static OP_LANES_CLONES void lanes_solve(const op_pose_target *tg, const op_pose_
     }
 }
 
-/* one frame the one-frame way */
-static void one_frame(const op_pose_target *tg, const double *f, const unsigned char *visible, long m,
-                      int flags, double *R, double *t, int *triple, int *n_candidates, double *residual_rad,
-                      double *residuals_rad, unsigned char *ok)
+/* one prepared frame the one-frame way */
+static void one_frame(const op_pose_target *tg, const op_pose_frame *pf, long m, int flags, double *R, double *t,
+                      int *triple, int *n_candidates, double *residual_rad, double *residuals_rad, unsigned char *ok)
 {
-    const int n = tg->n;
-    ok[m] = (unsigned char)op_estimate_pose(tg, f + 3 * n * m, visible ? visible + n * m : 0, flags, R + 9 * m,
-                                            t + 3 * m, triple + 3 * m, n_candidates + m, residual_rad + m,
-                                            residuals_rad + n * m);
+    ok[m] = (unsigned char)op_estimate_pose_prepared(tg, pf, flags, R + 9 * m, t + 3 * m, triple + 3 * m,
+                                                     n_candidates + m, residual_rad + m, residuals_rad + tg->n * m);
 }
 
 /* A full group of OP_LANES frames (indices fm, prepared in PF) through the lanes; the lanes that left the
  * common path are redone one frame at a time. */
-static void flush_group(const op_pose_target *tg, const double *f, const unsigned char *visible, const long fm[L],
-                        const op_pose_frame PF[L], int flags, double *R, double *t, int *triple, int *n_candidates,
+static void flush_group(const op_pose_target *tg, const long fm[L], const op_pose_frame PF[L], int flags, double *R, double *t, int *triple, int *n_candidates,
                         double *residual_rad, double *residuals_rad, unsigned char *ok)
 {
     const op_pose_frame *P[L];
@@ -627,7 +623,7 @@ static void flush_group(const op_pose_target *tg, const double *f, const unsigne
     lanes_solve(tg, P, flags, Rl, tl, tri, nc, res, resv, fb);
     LANE {
         if (fb[l]) {
-            one_frame(tg, f, visible, fm[l], flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
+            one_frame(tg, &PF[l], fm[l], flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
         } else {
             n_candidates[fm[l]] = nc[l];
             residual_rad[fm[l]] = res[l];
@@ -643,27 +639,35 @@ void op_estimate_pose_batch(const op_pose_target *tg, const double *f, const uns
     op_pose_frame PF[L];
     long fm[L], m;
     int have = 0, l;
-    const int n = tg ? tg->n : 0, lanes_ok = tg && tg->n >= 4 && (flags & ~OP_POSE_NO_NEWTON) == 0;
+    const int lanes_ok = (flags & ~OP_POSE_NO_NEWTON) == 0;
+    if (!tg || tg->n < 4) { /* no usable target: every frame fails as op_estimate_pose fails it */
+        for (m = 0; m < M; ++m)
+            ok[m] = (unsigned char)op_estimate_pose(tg, f, visible, flags, R + 9 * m, t + 3 * m, triple + 3 * m,
+                                                    n_candidates + m, residual_rad + m, residuals_rad);
+        return;
+    }
     for (m = 0; m < M; ++m) {
-        if (!lanes_ok || !op_pose_prepare(tg, f + 3 * n * m, visible ? visible + n * m : 0, &PF[have]) ||
-            PF[have].ntry == 0) {
+        const int n = tg->n;
+        op_pose_frame *P = &PF[have];
+        op_pose_prepare(tg, f + 3 * n * m, visible ? visible + n * m : 0, P);
+        if (!lanes_ok || !P->ok || P->ntry == 0) {
             /* off the common path from the start: failing frames, no right-angle triple, other flags */
-            one_frame(tg, f, visible, m, flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
+            one_frame(tg, P, m, flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
             continue;
         }
-        if (have > 0 && PF[have].nseen != PF[0].nseen) {
+        if (have > 0 && P->nseen != PF[0].nseen) {
             /* the count changed: the frames waiting so far go one at a time, this one starts a group */
             for (l = 0; l < have; ++l)
-                one_frame(tg, f, visible, fm[l], flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
-            PF[0] = PF[have];
+                one_frame(tg, &PF[l], fm[l], flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
+            PF[0] = *P;
             have = 0;
         }
         fm[have++] = m;
         if (have == L) {
-            flush_group(tg, f, visible, fm, PF, flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
+            flush_group(tg, fm, PF, flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
             have = 0;
         }
     }
     for (l = 0; l < have; ++l)
-        one_frame(tg, f, visible, fm[l], flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
+        one_frame(tg, &PF[l], fm[l], flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
 }
