@@ -5,19 +5,26 @@
  * Why: one frame is a chain of a few hundred dependent operations (square roots and divisions among
  * them) that leaves most of the core idle; four frames side by side fill it.
  *
- * What runs in lanes: steps 3-5b and 7 on the best right-angle triple (pose.h), for frames with the
- * same number of seen emitters and flags 0 or OP_POSE_NO_NEWTON.  Steps 1-2 (seen emitters, triple
- * order) run per frame (op_pose_prepare).  Anything off the common path goes to op_estimate_pose for
- * that frame, which then decides exactly as it always does: no right-angle triple seen, the first
- * triple giving no candidate (the next ones are tried there), bearings that need renormalising in
- * P3P, a singular or non-finite system anywhere, OLAE's |g|^2 > 3, an atan2 residual, and every
- * frame of a batch with other flags.
- * No allocation, no global state; plain C99 (+ the optional clone attribute of lanes.h).
+ * What runs in lanes: steps 3-5b and 7 on the best right-angle triple (pose.h), for runs of frames with
+ * the same number of seen emitters and flags 0 or OP_POSE_NO_NEWTON.  Steps 1-2 (seen emitters, triple
+ * order) run per frame (op_pose_prepare).  A frame off the common path goes to
+ * op_estimate_pose_prepared, which decides it exactly as it always does: no right-angle triple seen,
+ * the first triple giving no candidate (the next ones are tried there), bearings that need
+ * renormalising in P3P, a singular or non-finite system anywhere, OLAE's |g|^2 > 3, an atan2
+ * residual, other flags, a run shorter than OP_LANES.
+ * No allocation, no global state; plain C99, plus the clone attribute of lanes.h and the pragmas below.
  */
-/* GCC vectorises the lane loops at -O3, few of them at -O2 (measured: 1,684 packed and 546 scalar
- * arithmetic instructions at -O3 against 412 and 635) */
+/* GCC vectorises few of the lane loops at -O2 (412 packed against 635 scalar arithmetic instructions in
+ * the AVX2 clone; 1,684 against 546 at -O3), and none whose selects have floating-point arms while it
+ * must assume they can trap (-ftrapping-math).  Nothing here reads the exception flags, and neither
+ * option changes a value (no contraction: -std=c99; no reassociation). */
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC optimize("O3", "no-trapping-math")
+#endif
+/* as in p3p_lanes.c: Clang would contract a * b + c into an FMA in the AVX2 clone, where pose.c's
+ * baseline code rounds the product */
+#if defined(__clang__)
+#pragma STDC FP_CONTRACT OFF
 #endif
 
 #include "pose_lanes.h"
