@@ -8,15 +8,19 @@
  * lanes are a faster schedule of the same arithmetic, not a second method.
  *
  * Vectorising sqrt needs -fno-math-errno (setup.py passes it); without it the code is still correct,
- * only scalar.  On x86-64 with GCC or Clang, OP_LANES_CLONES builds a function twice (baseline SSE2 and
- * x86-64-v3: AVX2, FMA) and picks one at load time from the CPU; elsewhere it is empty.
+ * only scalar.  On x86-64 with GCC or Clang and glibc, OP_LANES_CLONES builds a function twice (baseline
+ * SSE2 and x86-64-v3: AVX2, FMA) and picks one at load time from the CPU; elsewhere (or with
+ * -DOP_NO_CLONES) it is empty and the lanes are built for the compiler's target alone.
  */
 #ifndef OP_LANES_H
 #define OP_LANES_H
 
 #define OP_LANES 4
 
-#if defined(__GNUC__) && defined(__x86_64__) && defined(__ELF__) && !defined(OP_NO_CLONES)
+/* any C library header: glibc's defines __GLIBC__ (target_clones needs its IFUNC support; musl has none) */
+#include <limits.h>
+
+#if defined(__GNUC__) && defined(__x86_64__) && defined(__ELF__) && defined(__GLIBC__) && !defined(OP_NO_CLONES)
 #define OP_LANES_CLONES __attribute__((target_clones("arch=x86-64-v3", "default")))
 #else
 #define OP_LANES_CLONES
