@@ -639,13 +639,22 @@ static void flush_group(const op_pose_target *tg, const long fm[L], const op_pos
     }
 }
 
+/* frames waiting for a full group: OP_POSE_BATCH_GROUPS groups open at once, one per seen count, so that a
+ * batch whose count changes from frame to frame (views of three faces, two, one) still fills lanes */
+typedef struct {
+    int have;                /* frames waiting, 0 .. OP_LANES - 1 */
+    long fm[L];              /* their indices */
+    op_pose_frame PF[L];     /* and their steps 1-2 */
+} lanes_wait;
+
 void op_estimate_pose_batch(const op_pose_target *tg, const double *f, const unsigned char *visible, long M,
                             int flags, double *R, double *t, int *triple, int *n_candidates,
                             double *residual_rad, double *residuals_rad, unsigned char *ok)
 {
-    op_pose_frame PF[L];
-    long fm[L], m;
-    int have = 0, l;
+    lanes_wait W[OP_POSE_BATCH_GROUPS];
+    op_pose_frame one;
+    long m;
+    int g, l;
     const int lanes_ok = (flags & ~OP_POSE_NO_NEWTON) == 0;
     if (!tg || tg->n < 4) { /* no usable target: every frame fails as op_estimate_pose fails it */
         for (m = 0; m < M; ++m)
@@ -653,28 +662,39 @@ void op_estimate_pose_batch(const op_pose_target *tg, const double *f, const uns
                                                     n_candidates + m, residual_rad + m, residuals_rad);
         return;
     }
+    for (g = 0; g < OP_POSE_BATCH_GROUPS; ++g) W[g].have = 0;
     for (m = 0; m < M; ++m) {
         const int n = tg->n;
-        op_pose_frame *P = &PF[have];
-        op_pose_prepare(tg, f + 3 * n * m, visible ? visible + n * m : 0, P);
-        if (!lanes_ok || !P->ok || P->ntry == 0) {
+        lanes_wait *w = 0;
+        op_pose_prepare(tg, f + 3 * n * m, visible ? visible + n * m : 0, &one);
+        if (!lanes_ok || !one.ok || one.ntry == 0) {
             /* off the common path from the start: failing frames, no right-angle triple, other flags */
-            one_frame(tg, P, m, flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
+            one_frame(tg, &one, m, flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
             continue;
         }
-        if (have > 0 && P->nseen != PF[0].nseen) {
-            /* the count changed: the frames waiting so far go one at a time, this one starts a group */
-            for (l = 0; l < have; ++l)
-                one_frame(tg, &PF[l], fm[l], flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
-            PF[0] = *P;
-            have = 0;
+        /* the open group of this count, else an empty one, else the one with fewest frames waiting
+         * (those go one at a time) */
+        for (g = 0; g < OP_POSE_BATCH_GROUPS && !w; ++g)
+            if (W[g].have > 0 && W[g].PF[0].nseen == one.nseen) w = &W[g];
+        for (g = 0; g < OP_POSE_BATCH_GROUPS && !w; ++g)
+            if (W[g].have == 0) w = &W[g];
+        if (!w) {
+            w = &W[0];
+            for (g = 1; g < OP_POSE_BATCH_GROUPS; ++g)
+                if (W[g].have < w->have) w = &W[g];
+            for (l = 0; l < w->have; ++l)
+                one_frame(tg, &w->PF[l], w->fm[l], flags, R, t, triple, n_candidates, residual_rad, residuals_rad,
+                          ok);
+            w->have = 0;
         }
-        fm[have++] = m;
-        if (have == L) {
-            flush_group(tg, fm, PF, flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
-            have = 0;
+        w->PF[w->have] = one;
+        w->fm[w->have++] = m;
+        if (w->have == L) {
+            flush_group(tg, w->fm, w->PF, flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
+            w->have = 0;
         }
     }
-    for (l = 0; l < have; ++l)
-        one_frame(tg, &PF[l], fm[l], flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
+    for (g = 0; g < OP_POSE_BATCH_GROUPS; ++g)
+        for (l = 0; l < W[g].have; ++l)
+            one_frame(tg, &W[g].PF[l], W[g].fm[l], flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
 }
