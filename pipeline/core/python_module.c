@@ -23,12 +23,27 @@
  * n (N,) intp.  The loop runs here, without the GIL.
  */
 #include "p3p.h"
+#include "p3p_lanes.h"
+
+/* One problem of p3p_batch by the one-problem solver of `kind` (0..3, as in core_p3p_batch). */
+static int op_p3p_one(int kind, const double *fm, const double *gm, const op_orthogonal_geometry *geo,
+                      double *Rm, double *tm)
+{
+    switch (kind) {
+    case 0: return op_p3p_kneip(fm, gm, Rm, tm);
+    case 1: return op_p3p_kneip_normalized(fm, gm, Rm, tm);
+    case 2: return op_p3p_kneip_orthogonal(fm, geo, Rm, tm);
+    default: return op_p3p_kneip_square(fm, gm[0], Rm, tm);
+    }
+}
 
 PyDoc_STRVAR(core_p3p_batch_doc,
 "p3p_batch(variant, bearings, geometry) -> (R, t, n)\n\n"
 "variant: 'kneip', 'kneip_normalized', 'kneip_orthogonal' or 'kneip_square'.\n"
 "bearings (Mf, 9), geometry (Mg, k) float64 with Mf, Mg in {1, N}; k = 9 (points),\n"
-"2 (a, b) or 1 (a).  R (N,4,3,3), t (N,4,3) NaN beyond n (N,).");
+"2 (a, b) or 1 (a).  R (N,4,3,3), t (N,4,3) NaN beyond n (N,).\n"
+"Groups of 4 problems run side by side in lanes (p3p_lanes.h), the rest one at a time;\n"
+"the results are bit for bit those of the one-problem solvers either way.");
 
 static PyObject *core_p3p_batch(PyObject *self, PyObject *args)
 {
@@ -78,19 +93,56 @@ static PyObject *core_p3p_batch(PyObject *self, PyObject *args)
         op_orthogonal_geometry geo;
         Py_BEGIN_ALLOW_THREADS
         if (kind == 2 && Mg == 1) op_orthogonal_geometry_init(&geo, g[0], g[1]);
-        for (m = 0; m < N; m++) {
+        if (kind == 3 && Mg == 1) op_orthogonal_geometry_init(&geo, g[0], g[0]);
+        /* groups of OP_LANES problems side by side (op_p3p_general_lanes / op_p3p_canonical_lanes);
+         * a lane they flag scalar, and the last N % OP_LANES problems, by the one-problem solver */
+        for (m = 0; m + OP_LANES <= N; m += OP_LANES) {
+            double fl[9][OP_LANES], Pl[9][OP_LANES], RL[4][9][OP_LANES], tL[4][3][OP_LANES], vL[4][OP_LANES];
+            op_orthogonal_geometry gl[OP_LANES];
+            const op_orthogonal_geometry *gp[OP_LANES];
+            int sq[OP_LANES], nl[OP_LANES], scl[OP_LANES], l, c, s;
+            for (l = 0; l < OP_LANES; l++) {
+                const double *fm = f + sf * (m + l), *gm = g + sg * (m + l);
+                for (c = 0; c < 9; c++) fl[c][l] = fm[c];
+                if (kind <= 1) {
+                    for (c = 0; c < 9; c++) Pl[c][l] = gm[c];
+                } else {
+                    /* square: op_p3p_canonical_lanes's geometry (a, a) (p3p_lanes.h) */
+                    if (Mg != 1) op_orthogonal_geometry_init(&gl[l], gm[0], kind == 3 ? gm[0] : gm[1]);
+                    gp[l] = (Mg != 1) ? &gl[l] : &geo;
+                    sq[l] = kind == 3;
+                }
+            }
+            if (kind <= 1)
+                op_p3p_general_lanes((const double(*)[OP_LANES])fl, (const double(*)[OP_LANES])Pl, kind, RL, tL, vL,
+                                     nl, scl);
+            else
+                op_p3p_canonical_lanes((const double(*)[OP_LANES])fl, gp, sq, RL, tL, vL, nl, scl);
+            for (l = 0; l < OP_LANES; l++) {
+                const npy_intp ml = m + l;
+                double *Rm = R + 36 * ml, *tm = t + 12 * ml;
+                int j = 0;
+                if (scl[l]) {
+                    j = op_p3p_one(kind, f + sf * ml, g + sg * ml, kind == 2 ? gp[l] : NULL, Rm, tm);
+                } else {
+                    for (s = 0; s < 4; s++) {
+                        if (vL[s][l] != 1.0) continue;
+                        for (c = 0; c < 9; c++) Rm[9 * j + c] = RL[s][c][l];
+                        for (c = 0; c < 3; c++) tm[3 * j + c] = tL[s][c][l];
+                        j++;
+                    }
+                }
+                n[ml] = j;
+                for (c = 9 * j; c < 36; c++) Rm[c] = NAN;
+                for (c = 3 * j; c < 12; c++) tm[c] = NAN;
+            }
+        }
+        for (; m < N; m++) {
             const double *fm = f + sf * m, *gm = g + sg * m;
             double *Rm = R + 36 * m, *tm = t + 12 * m;
             int c, s;
-            switch (kind) {
-            case 0: s = op_p3p_kneip(fm, gm, Rm, tm); break;
-            case 1: s = op_p3p_kneip_normalized(fm, gm, Rm, tm); break;
-            case 2:
-                if (Mg != 1) op_orthogonal_geometry_init(&geo, gm[0], gm[1]);
-                s = op_p3p_kneip_orthogonal(fm, &geo, Rm, tm);
-                break;
-            default: s = op_p3p_kneip_square(fm, gm[0], Rm, tm); break;
-            }
+            if (kind == 2 && Mg != 1) op_orthogonal_geometry_init(&geo, gm[0], gm[1]);
+            s = op_p3p_one(kind, fm, gm, &geo, Rm, tm);
             n[m] = s;
             for (c = 9 * s; c < 36; c++) Rm[c] = NAN;
             for (c = 3 * s; c < 12; c++) tm[c] = NAN;
