@@ -1110,6 +1110,172 @@ fail:
     return NULL;
 }
 
+PyDoc_STRVAR(bench_p3p_batch_lanes_doc,
+"bench_p3p_batch_lanes(bearings, points, a, b, reps, rounds, solvers) -> (ns, checksum)\n\n"
+"bearings, points (M, 3, 3) float64 (M >= 4; the first M - M % 4 are used); solver codes as\n"
+"bench_p3p (0 kneip, 1 kneip_normalized on the points; 2 kneip_orthogonal(a, b), 3 kneip_square(a)).\n"
+"Round by round, for each solver in turn: one problem at a time (the one-problem solver, [..., 0]),\n"
+"then the same problems four side by side (op_p3p_general_lanes / op_p3p_canonical_lanes, [..., 1];\n"
+"lanes flagged scalar re-solved by the one-problem solver inside the timed loop; bearings and points\n"
+"packed lane-major once, outside it).  ns per problem, shape (2, rounds, len(solvers), 2):\n"
+"[0] CLOCK_MONOTONIC, [1] CLOCK_THREAD_CPUTIME_ID.");
+
+static PyObject *bench_p3p_batch_lanes(PyObject *self, PyObject *args)
+{
+    PyObject *fo, *Po, *so;
+    double a, b;
+    Py_ssize_t reps, rounds;
+    npy_intp tail33[2] = {3, 3};
+    PyArrayObject *fa = NULL, *Pa = NULL, *sa = NULL, *pfa = NULL, *pPa = NULL, *out = NULL;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOddnnO", &fo, &Po, &a, &b, &reps, &rounds, &so)) return NULL;
+    if (reps < 1 || rounds < 1) {
+        PyErr_SetString(PyExc_ValueError, "reps and rounds must be >= 1");
+        return NULL;
+    }
+    fa = op_bench_array(fo, 3, tail33, "bearings");
+    Pa = fa ? op_bench_array(Po, 3, tail33, "points") : NULL;
+    sa = Pa ? (PyArrayObject *)PyArray_FROMANY(so, NPY_INT, 1, 1, NPY_ARRAY_IN_ARRAY) : NULL;
+    if (!sa) goto fail;
+    if (PyArray_DIM(Pa, 0) != PyArray_DIM(fa, 0)) {
+        PyErr_SetString(PyExc_ValueError, "bearings and points: different batch sizes");
+        goto fail;
+    }
+    if (PyArray_DIM(fa, 0) < OP_LANES) {
+        PyErr_SetString(PyExc_ValueError, "bearings: at least 4 problems");
+        goto fail;
+    }
+    {
+        const npy_intp G = PyArray_DIM(fa, 0) / OP_LANES, M = G * OP_LANES;
+        const int K = (int)PyArray_DIM(sa, 0);
+        const double *f = (const double *)PyArray_DATA(fa), *P = (const double *)PyArray_DATA(Pa);
+        const int *codes = (const int *)PyArray_DATA(sa);
+        npy_intp dims[4];
+        double *res, *pf, *pP, chk = 0.0;
+        op_orthogonal_geometry g, gs;
+        const op_orthogonal_geometry *gpo[OP_LANES], *gps[OP_LANES];
+        int sqo[OP_LANES], sqs[OP_LANES], l, k, bad = 0;
+        Py_ssize_t r;
+        npy_intp gi, c;
+        if (K < 1 || K > OP_BENCH_MAX_SOLVERS) {
+            PyErr_SetString(PyExc_ValueError, "solvers: 1 to 8 codes");
+            goto fail;
+        }
+        for (k = 0; k < K; k++)
+            if (codes[k] < 0 || codes[k] > 3) bad = 1;
+        if (bad) {
+            PyErr_SetString(PyExc_ValueError, "solvers: codes 0..3");
+            goto fail;
+        }
+        if (!op_orthogonal_geometry_init(&g, a, b) || !op_orthogonal_geometry_init(&gs, a, a)) {
+            PyErr_SetString(PyExc_ValueError, "a and b must be positive and finite");
+            goto fail;
+        }
+        dims[0] = G;
+        dims[1] = 9 * OP_LANES;
+        pfa = (PyArrayObject *)PyArray_SimpleNew(2, dims, NPY_DOUBLE);
+        pPa = pfa ? (PyArrayObject *)PyArray_SimpleNew(2, dims, NPY_DOUBLE) : NULL;
+        dims[0] = 2;
+        dims[1] = (npy_intp)rounds;
+        dims[2] = K;
+        dims[3] = 2;
+        out = pPa ? (PyArrayObject *)PyArray_SimpleNew(4, dims, NPY_DOUBLE) : NULL;
+        if (!out) goto fail;
+        pf = (double *)PyArray_DATA(pfa);
+        pP = (double *)PyArray_DATA(pPa);
+        res = (double *)PyArray_DATA(out);
+        for (l = 0; l < OP_LANES; l++) {
+            gpo[l] = &g;
+            gps[l] = &gs;
+            sqo[l] = 0;
+            sqs[l] = 1;
+        }
+        for (gi = 0; gi < G; gi++)
+            for (l = 0; l < OP_LANES; l++)
+                for (c = 0; c < 9; c++) {
+                    pf[(9 * gi + c) * OP_LANES + l] = f[9 * (OP_LANES * gi + l) + c];
+                    pP[(9 * gi + c) * OP_LANES + l] = P[9 * (OP_LANES * gi + l) + c];
+                }
+        Py_BEGIN_ALLOW_THREADS
+        for (r = 0; r < rounds; r++) {
+            for (k = 0; k < K; k++) {
+                const int code = codes[k];
+                int which;
+                for (which = 0; which < 2; which++) {
+                    double R[36], t[12], t0, t1, c0, c1;
+                    npy_intp m;
+                    Py_ssize_t rep;
+                    c0 = op_bench_cpu_ns();
+                    t0 = op_bench_now_ns();
+                    if (which == 0) {
+                        switch (code) {
+                        case OPB_KNEIP:
+                            OPB_P3P_LOOP(op_p3p_kneip(fm, Pm, R, t))
+                            break;
+                        case OPB_KNEIP_NORMALIZED:
+                            OPB_P3P_LOOP(op_p3p_kneip_normalized(fm, Pm, R, t))
+                            break;
+                        case OPB_KNEIP_ORTHOGONAL:
+                            OPB_P3P_LOOP(op_p3p_kneip_orthogonal(fm, &g, R, t))
+                            break;
+                        default:
+                            OPB_P3P_LOOP(op_p3p_kneip_square(fm, a, R, t))
+                            break;
+                        }
+                    } else {
+                        for (gi = 0; gi < G; gi++) {
+                            const double(*fl)[OP_LANES] = (const double(*)[OP_LANES])(pf + 9 * OP_LANES * gi);
+                            const double(*Pl)[OP_LANES] = (const double(*)[OP_LANES])(pP + 9 * OP_LANES * gi);
+                            for (rep = 0; rep < reps; rep++) {
+                                double RL[4][9][OP_LANES], tL[4][3][OP_LANES], vL[4][OP_LANES];
+                                int n[OP_LANES], sc[OP_LANES];
+                                if (code <= OPB_KNEIP_NORMALIZED)
+                                    op_p3p_general_lanes(fl, Pl, code == OPB_KNEIP_NORMALIZED, RL, tL, vL, n, sc);
+                                else if (code == OPB_KNEIP_ORTHOGONAL)
+                                    op_p3p_canonical_lanes(fl, gpo, sqo, RL, tL, vL, n, sc);
+                                else
+                                    op_p3p_canonical_lanes(fl, gps, sqs, RL, tL, vL, n, sc);
+                                for (l = 0; l < OP_LANES; l++) {
+                                    if (sc[l]) {
+                                        const double *fm = f + 9 * (OP_LANES * gi + l), *Pm = P + 9 * (OP_LANES * gi + l);
+                                        switch (code) {
+                                        case OPB_KNEIP: n[l] = op_p3p_kneip(fm, Pm, R, t); break;
+                                        case OPB_KNEIP_NORMALIZED: n[l] = op_p3p_kneip_normalized(fm, Pm, R, t); break;
+                                        case OPB_KNEIP_ORTHOGONAL: n[l] = op_p3p_kneip_orthogonal(fm, &g, R, t); break;
+                                        default: n[l] = op_p3p_kneip_square(fm, a, R, t); break;
+                                        }
+                                    }
+                                    chk += n[l];
+                                }
+                                if (vL[0][0] == 1.0) chk += tL[0][0][0];
+                            }
+                        }
+                    }
+                    t1 = op_bench_now_ns();
+                    c1 = op_bench_cpu_ns();
+                    res[(r * K + k) * 2 + which] = (t1 - t0) / ((double)M * (double)reps);
+                    res[((rounds + r) * K + k) * 2 + which] = (c1 - c0) / ((double)M * (double)reps);
+                }
+            }
+        }
+        Py_END_ALLOW_THREADS
+        Py_DECREF(fa);
+        Py_DECREF(Pa);
+        Py_DECREF(sa);
+        Py_DECREF(pfa);
+        Py_DECREF(pPa);
+        return Py_BuildValue("Nd", (PyObject *)out, chk);
+    }
+fail:
+    Py_XDECREF(fa);
+    Py_XDECREF(Pa);
+    Py_XDECREF(sa);
+    Py_XDECREF(pfa);
+    Py_XDECREF(pPa);
+    Py_XDECREF(out);
+    return NULL;
+}
+
 /* ===== end section: bench ===== */
 
 /* ===== section: camera ===== */
@@ -1186,6 +1352,7 @@ static PyMethodDef core_methods[] = {
     {"bench_olae", bench_olae, METH_VARARGS, bench_olae_doc},
     {"bench_pose", bench_pose, METH_VARARGS, bench_pose_doc},
     {"bench_p3p_lanes", bench_p3p_lanes, METH_VARARGS, bench_p3p_lanes_doc},
+    {"bench_p3p_batch_lanes", bench_p3p_batch_lanes, METH_VARARGS, bench_p3p_batch_lanes_doc},
     /* ----- methods: camera ----- */
     {"undistort", core_undistort, METH_VARARGS, core_undistort_doc},
     {NULL, NULL, 0, NULL}
