@@ -487,14 +487,16 @@ def run_time(cfg: Config, prog: Progress) -> dict:
         prog.step(f"time P3P u={u}: 100 problems", 8)
         res_u["batch"], _ = _time_p3p_c(f[:cfg.batch], P[:cfg.batch], u, 1, cfg.rounds, variants)
         res_u["batch"]["size"] = cfg.batch
-        # the tailored solver four problems at a time (op_p3p_canonical_lanes), alternated with one at a time
+        # every solver four problems at a time (op_p3p_general_lanes / op_p3p_canonical_lanes), and one at
+        # a time, interleaved in one run (solver by solver, one then lanes, round by round)
         from . import _core
         lanes = {}
-        for sq in ((False, True) if u == 1 else (False,)):
-            name = "kneip_square" if sq else "kneip_orthogonal"
-            ns, _ = _core.bench_p3p_lanes(f[:cfg.batch], 1.0, float(u), sq, 1, int(cfg.rounds))
-            lanes[name] = _clock_stats(ns[0, :, 0], ns[1, :, 0])
-            lanes[name + ", 4 lanes"] = _clock_stats(ns[0, :, 1], ns[1, :, 1])
+        codes = np.array([P3P_CODES[v] for v in variants], dtype=np.intc)
+        ns, _ = _core.bench_p3p_batch_lanes(f[:cfg.batch], P[:cfg.batch], 1.0, float(u), 1, int(cfg.rounds), codes)
+        for k, name in enumerate(variants):
+            lanes[name] = _clock_stats(ns[0, :, k, 0], ns[1, :, k, 0])
+            lanes[name + ", 4 lanes"] = _clock_stats(ns[0, :, k, 1], ns[1, :, k, 1])
+        lanes["size"] = int(cfg.batch) // 4 * 4
         res_u["lanes"] = lanes
         prog.step(f"time P3P u={u}: batch", 2)
         out["p3p"][str(u)] = res_u
@@ -550,6 +552,12 @@ def run_time(cfg: Config, prog: Progress) -> dict:
     py["olae_tailored per call"] = _per_call_ns(lambda: olae_mod.olae_tailored(tg, cam), cfg.py_calls)
     out["python"] = py
     out["headline"] = _time_headline(out)
+    ln = out["p3p"].get("3", {}).get("lanes") or {}
+    if "kneip, 4 lanes" in ln and "kneip_orthogonal, 4 lanes" in ln:  # like for like: both in lanes
+        out["headline"]["orthogonal_over_kneip_lanes_cpu"] = (ln["kneip_orthogonal, 4 lanes"]["cpu_ns"] /
+                                                              ln["kneip, 4 lanes"]["cpu_ns"])
+        out["headline"]["orthogonal_over_kneip_one_at_a_time_cpu"] = (ln["kneip_orthogonal"]["cpu_ns"] /
+                                                                      ln["kneip"]["cpu_ns"])
     out["thesis"] = THESIS_TIME
     out["targets"] = TARGETS
     return out
@@ -642,16 +650,24 @@ def time_tables(t: dict, md: bool = False) -> str:
     rows = []
     for u in ("3", "1"):
         ln = t["p3p"].get(u, {}).get("lanes") or {}
-        for v in ("kneip_orthogonal", "kneip_square"):
+        for v in P3P_VARIANTS:
             if v in ln and v + ", 4 lanes" in ln:
                 one, four = ln[v], ln[v + ", 4 lanes"]
                 rows.append([u, v, _fmt(one["ns"], ".1f"), _fmt(four["ns"], ".1f"), _fmt(one["cpu_ns"], ".1f"),
                              _fmt(four["cpu_ns"], ".1f"), _fmt(four["cpu_ns"] / one["cpu_ns"], ".2f")])
     if rows:
-        parts.append("\nTailored P3P on a batch, one problem at a time vs four side by side in lanes "
-                     "(op_p3p_canonical_lanes: the same candidates bit for bit), ns per problem\n")
+        parts.append("\nP3P on a batch, one problem at a time vs four side by side in lanes "
+                     "(op_p3p_general_lanes, op_p3p_canonical_lanes: the same candidates bit for bit), "
+                     "interleaved in one run, ns per problem\n")
         parts.append(tab(["u", "solver", "one ns", "lanes ns", "one cpu ns", "lanes cpu ns", "lanes / one (cpu)"],
                          rows))
+        ln = t["p3p"].get("3", {}).get("lanes") or {}
+        if all(k in ln for k in ("kneip", "kneip, 4 lanes", "kneip_orthogonal", "kneip_orthogonal, 4 lanes")):
+            r1 = ln["kneip_orthogonal"]["cpu_ns"] / ln["kneip"]["cpu_ns"]
+            r4 = ln["kneip_orthogonal, 4 lanes"]["cpu_ns"] / ln["kneip, 4 lanes"]["cpu_ns"]
+            parts.append(f"\nkneip_orthogonal / kneip, u=3, batch of {ln.get('size', '?')}, thread CPU time: "
+                         f"{r1:.3f} one problem at a time, {r4:.3f} like for like in lanes "
+                         f"(target <= {TARGETS['orthogonal_over_kneip_max']})")
     rows = []
     for label, res in t["olae"].items():
         for mode in ("one_problem", "100_problems"):
