@@ -655,7 +655,7 @@ static inline int pose_prepare(const op_pose_target *tg, const double *f, const 
     double *bn = P->bn, *bs = P->bs, *Ps = P->Ps;
     int *idx = P->idx, *o = P->order;
     const int n = tg->n;
-    int i, k, a, nseen = 0;
+    int i, a, nseen = 0;
     unsigned smask = 0;
     /* best three triples so far (score, index) */
     double s0 = -1.0, s1 = -1.0, s2 = -1.0;
@@ -663,16 +663,23 @@ static inline int pose_prepare(const op_pose_target *tg, const double *f, const 
     /* 1. seen emitters, normalised bearings */
     for (i = 0; i < n; ++i) {
         const double *fi = f + 3 * i;
-        double nn;
+        double nn, b0, b1, b2;
         if (visible && !visible[i]) continue;
-        if (isnan(fi[0]) || isnan(fi[1]) || isnan(fi[2])) continue;
-        nn = sqrt(fi[0] * fi[0] + fi[1] * fi[1] + fi[2] * fi[2]);
+        /* a sum of squares is NaN exactly when a component is (no inf - inf can occur) */
+        nn = fi[0] * fi[0] + fi[1] * fi[1] + fi[2] * fi[2];
+        if (isnan(nn)) continue;
+        nn = sqrt(nn);
         if (!(nn >= POSE_MIN_NORM) || !isfinite(nn)) return 0;
         nn = 1.0 / nn;
-        for (k = 0; k < 3; ++k) {
-            bn[3 * i + k] = bs[3 * nseen + k] = fi[k] * nn;
-            Ps[3 * nseen + k] = tg->P[3 * i + k];
-        }
+        b0 = fi[0] * nn;
+        b1 = fi[1] * nn;
+        b2 = fi[2] * nn;
+        bn[3 * i] = bs[3 * nseen] = b0;
+        bn[3 * i + 1] = bs[3 * nseen + 1] = b1;
+        bn[3 * i + 2] = bs[3 * nseen + 2] = b2;
+        Ps[3 * nseen] = tg->P[3 * i];
+        Ps[3 * nseen + 1] = tg->P[3 * i + 1];
+        Ps[3 * nseen + 2] = tg->P[3 * i + 2];
         idx[nseen++] = i;
         smask |= 1u << i;
     }

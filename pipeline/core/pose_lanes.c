@@ -613,24 +613,23 @@ static void one_frame(const op_pose_target *tg, const op_pose_frame *pf, long m,
 
 /* A full group of OP_LANES frames (indices fm, prepared in PF) through the lanes; the lanes that left the
  * common path are redone one frame at a time. */
-static void flush_group(const op_pose_target *tg, const long fm[L], const op_pose_frame PF[L], int flags, double *R, double *t, int *triple, int *n_candidates,
-                        double *residual_rad, double *residuals_rad, unsigned char *ok)
+static void flush_group(const op_pose_target *tg, const long fm[L], const op_pose_frame *const PF[L], int flags,
+                        double *R, double *t, int *triple, int *n_candidates, double *residual_rad,
+                        double *residuals_rad, unsigned char *ok)
 {
-    const op_pose_frame *P[L];
     double *Rl[L], *tl[L], *resv[L], res[L];
     int *tri[L], nc[L], fb[L], l;
     const int n = tg->n;
     LANE {
-        P[l] = &PF[l];
         Rl[l] = R + 9 * fm[l];
         tl[l] = t + 3 * fm[l];
         tri[l] = triple + 3 * fm[l];
         resv[l] = residuals_rad + n * fm[l];
     }
-    lanes_solve(tg, P, flags, Rl, tl, tri, nc, res, resv, fb);
+    lanes_solve(tg, PF, flags, Rl, tl, tri, nc, res, resv, fb);
     LANE {
         if (fb[l]) {
-            one_frame(tg, &PF[l], fm[l], flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
+            one_frame(tg, PF[l], fm[l], flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
         } else {
             n_candidates[fm[l]] = nc[l];
             residual_rad[fm[l]] = res[l];
@@ -639,20 +638,23 @@ static void flush_group(const op_pose_target *tg, const long fm[L], const op_pos
     }
 }
 
-/* frames waiting for a full group: OP_POSE_BATCH_GROUPS groups open at once, one per seen count, so that a
- * batch whose count changes from frame to frame (views of three faces, two, one) still fills lanes */
+/* Frames waiting for a full group: OP_POSE_BATCH_GROUPS groups open at once, one per seen count, so that a
+ * batch whose count changes from frame to frame (views of three faces, two, one) still fills lanes.  The
+ * prepared frames stay where op_pose_prepare wrote them: a group holds pointers, and the spare frame
+ * each new frame is prepared into trades places with the slot it joins (no copies). */
 typedef struct {
-    int have;                /* frames waiting, 0 .. OP_LANES - 1 */
-    long fm[L];              /* their indices */
-    op_pose_frame PF[L];     /* and their steps 1-2 */
+    int have;                       /* frames waiting, 0 .. OP_LANES - 1 */
+    long fm[L];                     /* their indices */
+    op_pose_frame *PF[L];           /* their steps 1-2 (slots beyond have: free storage of this group) */
 } lanes_wait;
 
 void op_estimate_pose_batch(const op_pose_target *tg, const double *f, const unsigned char *visible, long M,
                             int flags, double *R, double *t, int *triple, int *n_candidates,
                             double *residual_rad, double *residuals_rad, unsigned char *ok)
 {
+    op_pose_frame store[OP_POSE_BATCH_GROUPS * L + 1];
     lanes_wait W[OP_POSE_BATCH_GROUPS];
-    op_pose_frame one;
+    op_pose_frame *spare = &store[OP_POSE_BATCH_GROUPS * L];
     long m;
     int g, l;
     const int lanes_ok = (flags & ~OP_POSE_NO_NEWTON) == 0;
@@ -662,20 +664,24 @@ void op_estimate_pose_batch(const op_pose_target *tg, const double *f, const uns
                                                     n_candidates + m, residual_rad + m, residuals_rad);
         return;
     }
-    for (g = 0; g < OP_POSE_BATCH_GROUPS; ++g) W[g].have = 0;
+    for (g = 0; g < OP_POSE_BATCH_GROUPS; ++g) {
+        W[g].have = 0;
+        LANE W[g].PF[l] = &store[g * L + l];
+    }
     for (m = 0; m < M; ++m) {
         const int n = tg->n;
         lanes_wait *w = 0;
-        op_pose_prepare(tg, f + 3 * n * m, visible ? visible + n * m : 0, &one);
-        if (!lanes_ok || !one.ok || one.ntry == 0) {
+        op_pose_frame *joined;
+        op_pose_prepare(tg, f + 3 * n * m, visible ? visible + n * m : 0, spare);
+        if (!lanes_ok || !spare->ok || spare->ntry == 0) {
             /* off the common path from the start: failing frames, no right-angle triple, other flags */
-            one_frame(tg, &one, m, flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
+            one_frame(tg, spare, m, flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
             continue;
         }
         /* the open group of this count, else an empty one, else the one with fewest frames waiting
          * (those go one at a time) */
         for (g = 0; g < OP_POSE_BATCH_GROUPS && !w; ++g)
-            if (W[g].have > 0 && W[g].PF[0].nseen == one.nseen) w = &W[g];
+            if (W[g].have > 0 && W[g].PF[0]->nseen == spare->nseen) w = &W[g];
         for (g = 0; g < OP_POSE_BATCH_GROUPS && !w; ++g)
             if (W[g].have == 0) w = &W[g];
         if (!w) {
@@ -683,18 +689,22 @@ void op_estimate_pose_batch(const op_pose_target *tg, const double *f, const uns
             for (g = 1; g < OP_POSE_BATCH_GROUPS; ++g)
                 if (W[g].have < w->have) w = &W[g];
             for (l = 0; l < w->have; ++l)
-                one_frame(tg, &w->PF[l], w->fm[l], flags, R, t, triple, n_candidates, residual_rad, residuals_rad,
+                one_frame(tg, w->PF[l], w->fm[l], flags, R, t, triple, n_candidates, residual_rad, residuals_rad,
                           ok);
             w->have = 0;
         }
-        w->PF[w->have] = one;
+        joined = spare;
+        spare = w->PF[w->have];
+        w->PF[w->have] = joined;
         w->fm[w->have++] = m;
         if (w->have == L) {
-            flush_group(tg, w->fm, w->PF, flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
+            flush_group(tg, w->fm, (const op_pose_frame *const *)w->PF, flags, R, t, triple, n_candidates,
+                        residual_rad, residuals_rad, ok);
             w->have = 0;
         }
     }
     for (g = 0; g < OP_POSE_BATCH_GROUPS; ++g)
         for (l = 0; l < W[g].have; ++l)
-            one_frame(tg, &W[g].PF[l], W[g].fm[l], flags, R, t, triple, n_candidates, residual_rad, residuals_rad, ok);
+            one_frame(tg, W[g].PF[l], W[g].fm[l], flags, R, t, triple, n_candidates, residual_rad, residuals_rad,
+                      ok);
 }
