@@ -253,6 +253,86 @@ fail:
     Py_XDECREF(sca);
     return NULL;
 }
+/*
+ * p3p_general_lanes(f (M,3,3), P (M,3,3), normalized): op_p3p_general_lanes over the batch in groups
+ * of OP_LANES (the last group padded with copies of the last problem); outputs as
+ * p3p_canonical_lanes (a test binding: no scalar fall-back).
+ */
+PyDoc_STRVAR(core_p3p_general_lanes_doc,
+"p3p_general_lanes(f, P, normalized) -> (R, t, valid, n, scalar)\n\n"
+"f, P (M,3,3) float64: kneip (normalized false) or kneip_normalized in lanes of 4.\n"
+"R (M,4,3,3), t (M,4,3) NaN where not valid (M,4); n (M,) accepted count;\n"
+"scalar (M,): lanes left to the one-problem solver (their other outputs unspecified).");
+
+static PyObject *core_p3p_general_lanes(PyObject *self, PyObject *args)
+{
+    PyObject *fo, *Po;
+    int normalized;
+    PyArrayObject *fa = NULL, *Pa = NULL, *Ra = NULL, *ta = NULL, *va = NULL, *na = NULL, *sca = NULL;
+    npy_intp M, dims[4];
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOp", &fo, &Po, &normalized)) return NULL;
+    fa = (PyArrayObject *)PyArray_FROMANY(fo, NPY_DOUBLE, 3, 3, NPY_ARRAY_IN_ARRAY);
+    Pa = fa ? (PyArrayObject *)PyArray_FROMANY(Po, NPY_DOUBLE, 3, 3, NPY_ARRAY_IN_ARRAY) : NULL;
+    if (!Pa) goto fail;
+    M = PyArray_DIM(fa, 0);
+    if (PyArray_DIM(fa, 1) != 3 || PyArray_DIM(fa, 2) != 3 || PyArray_DIM(Pa, 0) != M || PyArray_DIM(Pa, 1) != 3 ||
+        PyArray_DIM(Pa, 2) != 3) {
+        PyErr_SetString(PyExc_ValueError, "p3p_general_lanes: f and P must be (M, 3, 3)");
+        goto fail;
+    }
+    dims[0] = M; dims[1] = 4; dims[2] = 3; dims[3] = 3;
+    Ra = (PyArrayObject *)PyArray_SimpleNew(4, dims, NPY_DOUBLE);
+    ta = (PyArrayObject *)PyArray_SimpleNew(3, dims, NPY_DOUBLE);
+    va = (PyArrayObject *)PyArray_SimpleNew(2, dims, NPY_BOOL);
+    na = (PyArrayObject *)PyArray_SimpleNew(1, dims, NPY_INTP);
+    sca = (PyArrayObject *)PyArray_SimpleNew(1, dims, NPY_BOOL);
+    if (!Ra || !ta || !va || !na || !sca) goto fail;
+    {
+        const double *f = (const double *)PyArray_DATA(fa), *P = (const double *)PyArray_DATA(Pa);
+        double *Ro = (double *)PyArray_DATA(Ra), *to = (double *)PyArray_DATA(ta);
+        npy_bool *vo = (npy_bool *)PyArray_DATA(va), *so_ = (npy_bool *)PyArray_DATA(sca);
+        npy_intp *no = (npy_intp *)PyArray_DATA(na), m0;
+        Py_BEGIN_ALLOW_THREADS
+        for (m0 = 0; m0 < M; m0 += OP_LANES) {
+            double fl[9][OP_LANES], Pl[9][OP_LANES], R[4][9][OP_LANES], t[4][3][OP_LANES], valid[4][OP_LANES];
+            int n[OP_LANES], scalar[OP_LANES], l, k, s;
+            for (l = 0; l < OP_LANES; l++) {
+                const npy_intp m = (m0 + l < M) ? m0 + l : M - 1;
+                for (k = 0; k < 9; k++) {
+                    fl[k][l] = f[9 * m + k];
+                    Pl[k][l] = P[9 * m + k];
+                }
+            }
+            op_p3p_general_lanes((const double(*)[OP_LANES])fl, (const double(*)[OP_LANES])Pl, normalized, R, t, valid,
+                                 n, scalar);
+            for (l = 0; l < OP_LANES && m0 + l < M; l++) {
+                const npy_intp m = m0 + l;
+                no[m] = n[l];
+                so_[m] = scalar[l] != 0;
+                for (s = 0; s < 4; s++) {
+                    const int ok = valid[s][l] == 1.0;
+                    vo[4 * m + s] = (npy_bool)ok;
+                    for (k = 0; k < 9; k++) Ro[36 * m + 9 * s + k] = ok ? R[s][k][l] : NAN;
+                    for (k = 0; k < 3; k++) to[12 * m + 3 * s + k] = ok ? t[s][k][l] : NAN;
+                }
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    Py_DECREF(fa);
+    Py_DECREF(Pa);
+    return Py_BuildValue("NNNNN", Ra, ta, va, na, sca);
+fail:
+    Py_XDECREF(fa);
+    Py_XDECREF(Pa);
+    Py_XDECREF(Ra);
+    Py_XDECREF(ta);
+    Py_XDECREF(va);
+    Py_XDECREF(na);
+    Py_XDECREF(sca);
+    return NULL;
+}
 /* ===== end section: P3P ===== */
 
 /* ===== section: OLAE and pose ===== */
@@ -1341,6 +1421,7 @@ static PyMethodDef core_methods[] = {
     /* ----- methods: P3P ----- */
     {"p3p_batch", core_p3p_batch, METH_VARARGS, core_p3p_batch_doc},
     {"p3p_canonical_lanes", core_p3p_canonical_lanes, METH_VARARGS, core_p3p_canonical_lanes_doc},
+    {"p3p_general_lanes", core_p3p_general_lanes, METH_VARARGS, core_p3p_general_lanes_doc},
     /* ----- methods: OLAE and pose ----- */
     {"olae", core_olae, METH_VARARGS, core_olae_doc},
     {"olae_target_init", core_olae_target_init, METH_VARARGS, core_olae_target_init_doc},
