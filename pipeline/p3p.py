@@ -1,8 +1,10 @@
 """Kneip P3P solvers (Kneip, Scaramuzza, Siegwart, CVPR 2011), general and tailored.
 
 Four variants, one API, two backends (``backend="c"``, the default, runs the C99
-core ``pipeline/core/p3p.c`` with the batch loop in C; ``backend="numpy"`` is
-the readable vectorised reference below, the same algorithm step for step):
+core ``pipeline/core/p3p.c`` with the batch loop in C: a batch of 4 or more runs
+four problems side by side in ``p3p_lanes.c``, bit for bit the same results;
+``backend="numpy"`` is the readable vectorised reference below, the same
+algorithm step for step):
 
 ``kneip(bearings, points)``
     The general solver of the thesis ch. III.A.3 / Table 4 row 1: points given
