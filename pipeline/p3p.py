@@ -170,11 +170,29 @@ def _run(variant, bearings, geom, geom_tail, backend):
     return R.reshape(batch + (4, 3, 3)), t.reshape(batch + (4, 3)), n.reshape(batch)
 
 
+def _single_general(bearings, points, backend):
+    """True for one float64 C-contiguous (3, 3) problem with (3, 3) points on the C backend (as
+    :func:`_single_problem`: the broadcasting machinery costs several times the solve)."""
+    return (backend == "c" and type(bearings) is np.ndarray and type(points) is np.ndarray
+            and bearings.shape == (3, 3) and points.shape == (3, 3)
+            and bearings.dtype == np.float64 and points.dtype == np.float64
+            and bearings.flags.c_contiguous and points.flags.c_contiguous)
+
+
+def _solve_single_general(variant, bearings, points):
+    from . import _core
+
+    R, t, n = _core.p3p_batch(variant, bearings.reshape(1, 9), points.reshape(1, 9))
+    return R[0], t[0], n.reshape(())
+
+
 def kneip(bearings, points, backend="c"):
     """General Kneip P3P.  ``bearings (...,3,3)`` unit, ``points (...,3,3)`` world points.
 
     Returns ``R (...,4,3,3)``, ``t (...,4,3)``, ``n (...)``; ``X_cam = R @ X + t``.
     """
+    if _single_general(bearings, points, backend):
+        return _solve_single_general("kneip", bearings, points)
     f = _as_triplets(bearings, "bearings")
     P = _as_triplets(points, "points")
     return _run("kneip", f, P, (3, 3), backend)
@@ -182,6 +200,8 @@ def kneip(bearings, points, backend="c"):
 
 def kneip_normalized(bearings, points, backend="c"):
     """Distance-normalised Kneip P3P (thesis ch. IV.B); arguments as :func:`kneip`."""
+    if _single_general(bearings, points, backend):
+        return _solve_single_general("kneip_normalized", bearings, points)
     f = _as_triplets(bearings, "bearings")
     P = _as_triplets(points, "points")
     return _run("kneip_normalized", f, P, (3, 3), backend)

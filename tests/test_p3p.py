@@ -599,13 +599,16 @@ def test_degeneracy_tests_are_scale_invariant(backend):
 def test_single_problem_fast_path_equals_the_batch_path():
     # one (3, 3) float64 problem with float edges skips the broadcasting: same answers, same shapes
     d = protocol.thesis_trials(300, 3.0, 11)
-    for f in d["bearings"]:
-        f = np.ascontiguousarray(f)
+    for f, P in zip(d["bearings"], d["points"]):
+        f, P = np.ascontiguousarray(f), np.ascontiguousarray(P[:3])
         for single, batch in ((p3p.kneip_orthogonal(f, 1.0, 3.0), p3p.kneip_orthogonal(f[None], 1.0, 3.0)),
-                              (p3p.kneip_square(f, 1.0), p3p.kneip_square(f[None], 1.0))):
+                              (p3p.kneip_square(f, 1.0), p3p.kneip_square(f[None], 1.0)),
+                              (p3p.kneip(f, P), p3p.kneip(f[None], P[None])),
+                              (p3p.kneip_normalized(f, P), p3p.kneip_normalized(f[None], P[None]))):
             assert single[0].shape == (4, 3, 3) and single[1].shape == (4, 3) and single[2].shape == ()
             np.testing.assert_array_equal(single[0], batch[0][0])
             np.testing.assert_array_equal(single[1], batch[1][0])
             assert single[2] == batch[2][0]
     bad = np.full((3, 3), np.nan)
     assert p3p.kneip_orthogonal(bad, 1.0, 3.0)[2] == 0 and p3p.kneip_orthogonal(np.eye(3), -1.0, 3.0)[2] == 0
+    assert p3p.kneip(bad, np.eye(3))[2] == 0 and p3p.kneip(np.eye(3), np.zeros((3, 3)))[2] == 0
