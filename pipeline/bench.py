@@ -285,7 +285,13 @@ def machine_info() -> dict:
                                                 timeout=5).stdout.splitlines()[0]
     except Exception:
         pass
-    versions["core_cflags"] = "-std=c99 -O2 (setup.py)"
+    versions["core_cflags"] = "-std=c99 -O2 -fno-math-errno (setup.py)"
+    try:
+        from . import _core
+
+        info["lanes_build"] = _core.lanes_build()  # which clone of the lanes this CPU runs
+    except (ImportError, AttributeError):
+        pass
     info["versions"] = versions
     try:
         here = os.path.dirname(os.path.abspath(__file__))
@@ -1449,7 +1455,8 @@ def render_text(report: dict, md: bool = False) -> str:
         m = report["machine"]
         parts.append("# orthopose bench report\n")
         parts.append(f"Command: `{report['command']}`  \nDate (UTC): {report['date_utc']}  \n"
-                     f"Machine: {m['cpu']}, {m['cores']} cores, {m['platform']}  \n"
+                     f"Machine: {m['cpu']}, {m['cores']} cores, {m['platform']}; lanes build: "
+                     f"{m.get('lanes_build', '?')}  \n"
                      f"Versions: " + ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v) +
                      f"  \nGit: {m.get('git_commit')}  \nSeed: {report['config']['seed']}, "
                      f"quick: {report['config']['quick']}, wall time {report['wall_s']:.1f} s  \n"

@@ -101,3 +101,14 @@ def test_garbage_directions_in_lanes():
 def test_pose_lanes_c_builds_standalone(tmp_path):
     subprocess.run(["cc", "-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-O2", "-I", CORE, "-c",
                     os.path.join(CORE, "pose_lanes.c"), "-o", str(tmp_path / "pose_lanes.o")], check=True)
+
+
+def test_lanes_build_names_the_clone_this_cpu_runs():
+    from pipeline import _core
+
+    build = _core.lanes_build()
+    assert build in ("x86-64-v3", "baseline")
+    with open("/proc/cpuinfo") if os.path.exists("/proc/cpuinfo") else open(os.devnull) as fh:
+        flags = next((ln.split(":", 1)[1].split() for ln in fh if ln.startswith("flags")), None)
+    if flags is not None and not {"avx2", "fma", "bmi2"} <= set(flags):
+        assert build == "baseline"  # no AVX2: the resolver cannot have picked the v3 clone

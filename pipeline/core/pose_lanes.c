@@ -708,3 +708,13 @@ void op_estimate_pose_batch(const op_pose_target *tg, const double *f, const uns
             one_frame(tg, W[g].PF[l], W[g].fm[l], flags, R, t, triple, n_candidates, residual_rad, residuals_rad,
                       ok);
 }
+
+const char *op_lanes_build(void)
+{
+#if defined(__GNUC__) && defined(__x86_64__) && defined(__ELF__) && defined(__GLIBC__) && !defined(OP_NO_CLONES)
+    /* the test the clones' resolver makes */
+    __builtin_cpu_init();
+    if (__builtin_cpu_supports("x86-64-v3")) return "x86-64-v3";
+#endif
+    return "baseline";
+}

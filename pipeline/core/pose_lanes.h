@@ -21,4 +21,8 @@ void op_estimate_pose_batch(const op_pose_target *tg, const double *f, const uns
                             int flags, double *R, double *t, int *triple, int *n_candidates,
                             double *residual_rad, double *residuals_rad, unsigned char *ok);
 
+/* Which build of the lanes this CPU runs: "x86-64-v3" (AVX2, four lanes per instruction), "baseline"
+ * (SSE2 on x86-64, or whatever the compiler targets elsewhere: two lanes per instruction with SSE2). */
+const char *op_lanes_build(void);
+
 #endif

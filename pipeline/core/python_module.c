@@ -540,6 +540,18 @@ fail:
 #include "pose.h"
 #include "pose_lanes.h"
 
+PyDoc_STRVAR(core_lanes_build_doc,
+"lanes_build() -> str\n\n"
+"Which build of the lanes (pose_lanes.c, p3p_lanes.c) this CPU runs: 'x86-64-v3' (AVX2)\n"
+"or 'baseline' (SSE2 on x86-64).");
+
+static PyObject *core_lanes_build(PyObject *self, PyObject *args)
+{
+    (void)self;
+    (void)args;
+    return PyUnicode_FromString(op_lanes_build());
+}
+
 PyDoc_STRVAR(core_pose_target_init_doc,
 "pose_target_init(P (N,3), ijk (T,3) intc, a (T,), b (T,), R_bc (T,3,3), t_bc (T,3)) -> float64 array\n\n"
 "The op_pose_target struct, precomputed once per target, in an aligned float64 array.");
@@ -1427,6 +1439,7 @@ static PyMethodDef core_methods[] = {
     {"olae_target_init", core_olae_target_init, METH_VARARGS, core_olae_target_init_doc},
     {"olae_tailored", core_olae_tailored, METH_VARARGS, core_olae_tailored_doc},
     {"pose_target_init", core_pose_target_init, METH_VARARGS, core_pose_target_init_doc},
+    {"lanes_build", core_lanes_build, METH_NOARGS, core_lanes_build_doc},
     {"estimate_pose", (PyCFunction)(void (*)(void))core_estimate_pose, METH_FASTCALL, core_estimate_pose_doc},
     /* ----- methods: bench ----- */
     {"bench_p3p", bench_p3p, METH_VARARGS, bench_p3p_doc},
