@@ -169,6 +169,26 @@ fail:
  */
 #include "p3p_lanes.h"
 
+/* the test bindings' output: lanes m0 .. m0 + OP_LANES - 1 (those < M) of a lanes P3P call, NaN in the
+ * slots that hold no candidate */
+static void lanes_unpack(npy_intp m0, npy_intp M, double R[4][9][OP_LANES], double t[4][3][OP_LANES],
+                         double valid[4][OP_LANES], const int n[OP_LANES], const int scalar[OP_LANES], double *Ro,
+                         double *to, npy_bool *vo, npy_intp *no, npy_bool *so)
+{
+    int l, s, k;
+    for (l = 0; l < OP_LANES && m0 + l < M; l++) {
+        const npy_intp m = m0 + l;
+        no[m] = n[l];
+        so[m] = scalar[l] != 0;
+        for (s = 0; s < 4; s++) {
+            const int ok = valid[s][l] == 1.0;
+            vo[4 * m + s] = (npy_bool)ok;
+            for (k = 0; k < 9; k++) Ro[36 * m + 9 * s + k] = ok ? R[s][k][l] : NAN;
+            for (k = 0; k < 3; k++) to[12 * m + 3 * s + k] = ok ? t[s][k][l] : NAN;
+        }
+    }
+}
+
 PyDoc_STRVAR(core_p3p_canonical_lanes_doc,
 "p3p_canonical_lanes(f, a, b, square) -> (R, t, valid, n, scalar)\n\n"
 "f (M,3,3), a, b (M,) float64, square (M,) bool: the tailored P3P in lanes of 4.\n"
@@ -213,7 +233,7 @@ static PyObject *core_p3p_canonical_lanes(PyObject *self, PyObject *args)
             double fl[9][OP_LANES], R[4][9][OP_LANES], t[4][3][OP_LANES], valid[4][OP_LANES];
             op_orthogonal_geometry geo[OP_LANES];
             const op_orthogonal_geometry *gp[OP_LANES];
-            int square[OP_LANES], n[OP_LANES], scalar[OP_LANES], l, k, s;
+            int square[OP_LANES], n[OP_LANES], scalar[OP_LANES], l, k;
             for (l = 0; l < OP_LANES; l++) {
                 const npy_intp m = (m0 + l < M) ? m0 + l : M - 1;
                 for (k = 0; k < 9; k++) fl[k][l] = f[9 * m + k];
@@ -222,17 +242,7 @@ static PyObject *core_p3p_canonical_lanes(PyObject *self, PyObject *args)
                 gp[l] = &geo[l];
             }
             op_p3p_canonical_lanes((const double(*)[OP_LANES])fl, gp, square, R, t, valid, n, scalar);
-            for (l = 0; l < OP_LANES && m0 + l < M; l++) {
-                const npy_intp m = m0 + l;
-                no[m] = n[l];
-                so_[m] = scalar[l] != 0;
-                for (s = 0; s < 4; s++) {
-                    const int ok = valid[s][l] == 1.0;
-                    vo[4 * m + s] = (npy_bool)ok;
-                    for (k = 0; k < 9; k++) Ro[36 * m + 9 * s + k] = ok ? R[s][k][l] : NAN;
-                    for (k = 0; k < 3; k++) to[12 * m + 3 * s + k] = ok ? t[s][k][l] : NAN;
-                }
-            }
+            lanes_unpack(m0, M, R, t, valid, n, scalar, Ro, to, vo, no, so_);
         }
         Py_END_ALLOW_THREADS
     }
@@ -296,7 +306,7 @@ static PyObject *core_p3p_general_lanes(PyObject *self, PyObject *args)
         Py_BEGIN_ALLOW_THREADS
         for (m0 = 0; m0 < M; m0 += OP_LANES) {
             double fl[9][OP_LANES], Pl[9][OP_LANES], R[4][9][OP_LANES], t[4][3][OP_LANES], valid[4][OP_LANES];
-            int n[OP_LANES], scalar[OP_LANES], l, k, s;
+            int n[OP_LANES], scalar[OP_LANES], l, k;
             for (l = 0; l < OP_LANES; l++) {
                 const npy_intp m = (m0 + l < M) ? m0 + l : M - 1;
                 for (k = 0; k < 9; k++) {
@@ -306,17 +316,7 @@ static PyObject *core_p3p_general_lanes(PyObject *self, PyObject *args)
             }
             op_p3p_general_lanes((const double(*)[OP_LANES])fl, (const double(*)[OP_LANES])Pl, normalized, R, t, valid,
                                  n, scalar);
-            for (l = 0; l < OP_LANES && m0 + l < M; l++) {
-                const npy_intp m = m0 + l;
-                no[m] = n[l];
-                so_[m] = scalar[l] != 0;
-                for (s = 0; s < 4; s++) {
-                    const int ok = valid[s][l] == 1.0;
-                    vo[4 * m + s] = (npy_bool)ok;
-                    for (k = 0; k < 9; k++) Ro[36 * m + 9 * s + k] = ok ? R[s][k][l] : NAN;
-                    for (k = 0; k < 3; k++) to[12 * m + 3 * s + k] = ok ? t[s][k][l] : NAN;
-                }
-            }
+            lanes_unpack(m0, M, R, t, valid, n, scalar, Ro, to, vo, no, so_);
         }
         Py_END_ALLOW_THREADS
     }
