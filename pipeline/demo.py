@@ -146,4 +146,7 @@ def run(args) -> int:
                   f"{us:>8.1f} {bcol:>15}")
         print(f"{'':<8} (frames with >= 4 emitters seen: {int((nvis >= 4).sum())}; emitters seen per frame: "
               f"median {int(np.median(nvis))})")
+    print("us/call: one frame as a user calls each method from Python. For OpenCV that is "
+          "pipeline.baseline.opencv_pose (bearings to image points, the choice of 4 points, residuals), mostly "
+          "Python around cv2.solvePnP; cv2.solvePnP alone is timed by `orthopose bench --only pose`.")
     return 0
