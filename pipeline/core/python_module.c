@@ -1090,118 +1090,6 @@ fail:
     return NULL;
 }
 
-PyDoc_STRVAR(bench_p3p_lanes_doc,
-"bench_p3p_lanes(bearings, a, b, square, reps, rounds) -> (ns, checksum)\n\n"
-"bearings (M, 3, 3) float64 (M >= 4; the first M - M % 4 are used), one geometry (a, b; square:\n"
-"kneip_square(a)) for all.  Alternates, round by round, the one-problem tailored solver (column 0)\n"
-"and op_p3p_canonical_lanes on groups of 4 (column 1; lanes flagged scalar re-solved by the\n"
-"one-problem solver inside the timed loop; bearings packed lane-major once, outside it).\n"
-"ns per problem, shape (2, rounds, 2): [0] CLOCK_MONOTONIC, [1] CLOCK_THREAD_CPUTIME_ID.");
-
-static PyObject *bench_p3p_lanes(PyObject *self, PyObject *args)
-{
-    PyObject *fo;
-    double a, b;
-    int square;
-    Py_ssize_t reps, rounds;
-    npy_intp tail33[2] = {3, 3};
-    PyArrayObject *fa = NULL, *pa = NULL, *out = NULL;
-    (void)self;
-    if (!PyArg_ParseTuple(args, "Oddpnn", &fo, &a, &b, &square, &reps, &rounds)) return NULL;
-    if (reps < 1 || rounds < 1) {
-        PyErr_SetString(PyExc_ValueError, "reps and rounds must be >= 1");
-        return NULL;
-    }
-    fa = op_bench_array(fo, 3, tail33, "bearings");
-    if (!fa) goto fail;
-    if (PyArray_DIM(fa, 0) < OP_LANES) {
-        PyErr_SetString(PyExc_ValueError, "bearings: at least 4 problems");
-        goto fail;
-    }
-    {
-        const npy_intp G = PyArray_DIM(fa, 0) / OP_LANES, M = G * OP_LANES;
-        const double *f = (const double *)PyArray_DATA(fa);
-        npy_intp dims[3];
-        double *res, *packed, chk = 0.0;
-        op_orthogonal_geometry g;
-        const op_orthogonal_geometry *gp[OP_LANES];
-        int sq[OP_LANES], l;
-        Py_ssize_t r;
-        npy_intp gi, m, k;
-        if (!op_orthogonal_geometry_init(&g, a, square ? a : b)) {
-            PyErr_SetString(PyExc_ValueError, "a and b must be positive and finite");
-            goto fail;
-        }
-        dims[0] = G;
-        dims[1] = 9 * OP_LANES;
-        pa = (PyArrayObject *)PyArray_SimpleNew(2, dims, NPY_DOUBLE);
-        dims[0] = 2;
-        dims[1] = (npy_intp)rounds;
-        dims[2] = 2;
-        out = pa ? (PyArrayObject *)PyArray_SimpleNew(3, dims, NPY_DOUBLE) : NULL;
-        if (!out) goto fail;
-        packed = (double *)PyArray_DATA(pa);
-        res = (double *)PyArray_DATA(out);
-        for (l = 0; l < OP_LANES; l++) {
-            gp[l] = &g;
-            sq[l] = square;
-        }
-        for (gi = 0; gi < G; gi++)
-            for (l = 0; l < OP_LANES; l++)
-                for (k = 0; k < 9; k++) packed[(9 * gi + k) * OP_LANES + l] = f[9 * (OP_LANES * gi + l) + k];
-        Py_BEGIN_ALLOW_THREADS
-        for (r = 0; r < rounds; r++) {
-            int which;
-            for (which = 0; which < 2; which++) {
-                double R[36], t[12], t0, t1, c0, c1;
-                Py_ssize_t rep;
-                c0 = op_bench_cpu_ns();
-                t0 = op_bench_now_ns();
-                if (which == 0) {
-                    for (m = 0; m < M; m++) {
-                        const double *fm = f + 9 * m;
-                        for (rep = 0; rep < reps; rep++) {
-                            const int ns = square ? op_p3p_kneip_square(fm, a, R, t) : op_p3p_kneip_orthogonal(fm, &g, R, t);
-                            chk += ns;
-                            if (ns > 0) chk += t[0];
-                        }
-                    }
-                } else {
-                    for (gi = 0; gi < G; gi++) {
-                        const double(*fl)[OP_LANES] = (const double(*)[OP_LANES])(packed + 9 * OP_LANES * gi);
-                        for (rep = 0; rep < reps; rep++) {
-                            double RL[4][9][OP_LANES], tL[4][3][OP_LANES], vL[4][OP_LANES];
-                            int n[OP_LANES], sc[OP_LANES];
-                            op_p3p_canonical_lanes(fl, gp, sq, RL, tL, vL, n, sc);
-                            for (l = 0; l < OP_LANES; l++) {
-                                if (sc[l]) {
-                                    const double *fm = f + 9 * (OP_LANES * gi + l);
-                                    n[l] = square ? op_p3p_kneip_square(fm, a, R, t) : op_p3p_kneip_orthogonal(fm, &g, R, t);
-                                }
-                                chk += n[l];
-                            }
-                            if (vL[0][0] == 1.0) chk += tL[0][0][0];
-                        }
-                    }
-                }
-                t1 = op_bench_now_ns();
-                c1 = op_bench_cpu_ns();
-                res[r * 2 + which] = (t1 - t0) / ((double)M * (double)reps);
-                res[(rounds + r) * 2 + which] = (c1 - c0) / ((double)M * (double)reps);
-            }
-        }
-        Py_END_ALLOW_THREADS
-        Py_DECREF(fa);
-        Py_DECREF(pa);
-        return Py_BuildValue("Nd", (PyObject *)out, chk);
-    }
-fail:
-    Py_XDECREF(fa);
-    Py_XDECREF(pa);
-    Py_XDECREF(out);
-    return NULL;
-}
-
 PyDoc_STRVAR(bench_p3p_batch_lanes_doc,
 "bench_p3p_batch_lanes(bearings, points, a, b, reps, rounds, solvers) -> (ns, checksum)\n\n"
 "bearings, points (M, 3, 3) float64 (M >= 4; the first M - M % 4 are used); solver codes as\n"
@@ -1445,7 +1333,6 @@ static PyMethodDef core_methods[] = {
     {"bench_p3p", bench_p3p, METH_VARARGS, bench_p3p_doc},
     {"bench_olae", bench_olae, METH_VARARGS, bench_olae_doc},
     {"bench_pose", bench_pose, METH_VARARGS, bench_pose_doc},
-    {"bench_p3p_lanes", bench_p3p_lanes, METH_VARARGS, bench_p3p_lanes_doc},
     {"bench_p3p_batch_lanes", bench_p3p_batch_lanes, METH_VARARGS, bench_p3p_batch_lanes_doc},
     /* ----- methods: camera ----- */
     {"undistort", core_undistort, METH_VARARGS, core_undistort_doc},
