@@ -219,17 +219,23 @@ static int op_quartic_real_roots(double A, double B, double C, double D, double 
      * (s^2 = 2m), roots +-s/2 -+ sqrt(disc), then shifted by -A/4 */
     hm = -0.5 * (m + p);
     {
-        const double d1 = hm - h, d2 = hm + h;
-        const double b1 = 0.5 * s - 0.25 * A, b2 = -0.5 * s - 0.25 * A;
-        if (d1 >= 0.0) {
-            const double sq = sqrt(d1);
-            y[n++] = b1 - sq;
-            y[n++] = b1 + sq;
-        }
-        if (d2 >= 0.0) {
-            const double sq = sqrt(d2);
-            y[n++] = b2 - sq;
-            y[n++] = b2 + sq;
+        /* nearly always one pair is real, the one whose discriminant is hm + |h|: which
+         * one that is follows the sign of h, a coin toss for a branch, so it is picked by
+         * copysign (the same values as the pair's own expressions, bit for bit) */
+        const double ah = fabs(h), lo = hm - ah, hi = hm + ah;
+        if (lo >= 0.0) { /* both real: pair 1 (hm - h), then pair 2 */
+            const double sq1 = sqrt(hm - h), sq2 = sqrt(hm + h);
+            const double b1 = 0.5 * s - 0.25 * A, b2 = -0.5 * s - 0.25 * A;
+            y[0] = b1 - sq1;
+            y[1] = b1 + sq1;
+            y[2] = b2 - sq2;
+            y[3] = b2 + sq2;
+            n = 4;
+        } else if (hi >= 0.0) {
+            const double sq = sqrt(hi), bb = -copysign(0.5 * s, h) - 0.25 * A;
+            y[0] = bb - sq;
+            y[1] = bb + sq;
+            n = 2;
         }
     }
     for (i = 0; i < n; i++) {
