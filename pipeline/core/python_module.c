@@ -733,6 +733,8 @@ fail:
  */
 #include <time.h>
 
+#include "kneip2011.h"
+
 static double op_bench_now_ns(void)
 {
     struct timespec ts;
@@ -775,8 +777,17 @@ static PyArrayObject *op_bench_array(PyObject *obj, int ndim, const npy_intp *ta
 
 #define OP_BENCH_MAX_SOLVERS 8
 
-/* Solver codes of bench_p3p. */
-enum { OPB_KNEIP = 0, OPB_KNEIP_NORMALIZED = 1, OPB_KNEIP_ORTHOGONAL = 2, OPB_KNEIP_SQUARE = 3 };
+/* Solver codes of bench_p3p.  4-6: the thesis's own solvers written as it describes them
+ * (core/thesis/kneip2011.c), so its timing experiment can be repeated beside ours. */
+enum {
+    OPB_KNEIP = 0,
+    OPB_KNEIP_NORMALIZED = 1,
+    OPB_KNEIP_ORTHOGONAL = 2,
+    OPB_KNEIP_SQUARE = 3,
+    OPB_KNEIP_2011 = 4,
+    OPB_ORTHOGONAL_2011 = 5,
+    OPB_ORTHOGONAL_2011_CANONICAL = 6
+};
 
 #define OPB_P3P_LOOP(CALL)                                            \
     for (m = 0; m < M; m++) {                                         \
@@ -794,7 +805,9 @@ PyDoc_STRVAR(bench_p3p_doc,
 "bench_p3p(bearings, points, a, b, reps, rounds, solvers) -> (ns, checksum)\n\n"
 "bearings, points: (M, 3, 3) float64.  For each of `rounds` rounds and each\n"
 "solver code in `solvers` in turn (0 kneip, 1 kneip_normalized,\n"
-"2 kneip_orthogonal(a, b), 3 kneip_square(a)), solves every problem `reps`\n"
+"2 kneip_orthogonal(a, b), 3 kneip_square(a); the thesis's solvers as written:\n"
+"4 Kneip 2011, 5 its tailored orthogonal(a, b) on the points (in units of a),\n"
+"6 the same on the canonical points, N = I), solves every problem `reps`\n"
 "times in a row and returns ns per solve, shape (2, rounds, len(solvers)):\n"
 "[0] CLOCK_MONOTONIC, [1] CLOCK_THREAD_CPUTIME_ID.");
 
@@ -828,6 +841,7 @@ static PyObject *bench_p3p(PyObject *self, PyObject *args)
         npy_intp dims[3];
         double *res, chk = 0.0;
         op_orthogonal_geometry g;
+        op_kneip2011_geometry g2011;
         int k, bad = 0;
         Py_ssize_t r;
         if (K < 1 || K > OP_BENCH_MAX_SOLVERS) {
@@ -835,12 +849,12 @@ static PyObject *bench_p3p(PyObject *self, PyObject *args)
             goto fail;
         }
         for (k = 0; k < K; k++)
-            if (codes[k] < 0 || codes[k] > 3) bad = 1;
+            if (codes[k] < 0 || codes[k] > OPB_ORTHOGONAL_2011_CANONICAL) bad = 1;
         if (bad) {
-            PyErr_SetString(PyExc_ValueError, "solvers: codes 0..3");
+            PyErr_SetString(PyExc_ValueError, "solvers: codes 0..6");
             goto fail;
         }
-        if (!op_orthogonal_geometry_init(&g, a, b)) {
+        if (!op_orthogonal_geometry_init(&g, a, b) || !op_kneip2011_geometry_init(&g2011, a, b)) {
             PyErr_SetString(PyExc_ValueError, "a and b must be positive and finite");
             goto fail;
         }
@@ -868,6 +882,15 @@ static PyObject *bench_p3p(PyObject *self, PyObject *args)
                 case OPB_KNEIP_ORTHOGONAL:
                     OPB_P3P_LOOP(op_p3p_kneip_orthogonal(fm, &g, R, t))
                     break;
+                case OPB_KNEIP_2011:
+                    OPB_P3P_LOOP(op_kneip2011(fm, Pm, R, t))
+                    break;
+                case OPB_ORTHOGONAL_2011:
+                    OPB_P3P_LOOP(op_kneip2011_orthogonal(fm, Pm, &g2011, R, t))
+                    break;
+                case OPB_ORTHOGONAL_2011_CANONICAL:
+                    OPB_P3P_LOOP(op_kneip2011_orthogonal(fm, NULL, &g2011, R, t))
+                    break;
                 default:
                     OPB_P3P_LOOP(op_p3p_kneip_square(fm, a, R, t))
                     break;
@@ -889,6 +912,80 @@ fail:
     Py_XDECREF(Pa);
     Py_XDECREF(sa);
     Py_XDECREF(out);
+    return NULL;
+}
+
+PyDoc_STRVAR(p3p_2011_doc,
+"p3p_2011(bearings, points, a, b, variant) -> (R, t, n)\n\n"
+"The thesis's solvers as written (core/thesis/kneip2011.c), for the bench's\n"
+"accuracy rows: variant 0 Kneip 2011 on `points`, 1 the thesis's tailored\n"
+"orthogonal(a, b) on `points` (in units of a), 2 the same on the canonical\n"
+"points (N = I).  bearings, points (M, 3, 3) float64; R (M, 4, 3, 3),\n"
+"t (M, 4, 3) with unused slots NaN, n (M,) int.");
+
+static PyObject *p3p_2011(PyObject *self, PyObject *args)
+{
+    PyObject *fo, *Po;
+    double a, b;
+    int variant;
+    npy_intp tail33[2] = {3, 3};
+    PyArrayObject *fa = NULL, *Pa = NULL, *Ra = NULL, *ta = NULL, *na = NULL;
+    op_kneip2011_geometry g;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOddi", &fo, &Po, &a, &b, &variant)) return NULL;
+    if (variant < 0 || variant > 2) {
+        PyErr_SetString(PyExc_ValueError, "variant: 0, 1 or 2");
+        return NULL;
+    }
+    if (!op_kneip2011_geometry_init(&g, a, b)) {
+        PyErr_SetString(PyExc_ValueError, "a and b must be positive and finite");
+        return NULL;
+    }
+    fa = op_bench_array(fo, 3, tail33, "bearings");
+    Pa = fa ? op_bench_array(Po, 3, tail33, "points") : NULL;
+    if (!Pa) goto fail;
+    if (PyArray_DIM(Pa, 0) != PyArray_DIM(fa, 0)) {
+        PyErr_SetString(PyExc_ValueError, "bearings and points: different batch sizes");
+        goto fail;
+    }
+    {
+        const npy_intp M = PyArray_DIM(fa, 0);
+        npy_intp dR[4] = {M, 4, 3, 3}, dt[3] = {M, 4, 3};
+        const double *f, *P;
+        double *R, *t;
+        int *n;
+        npy_intp m;
+        int k;
+        Ra = (PyArrayObject *)PyArray_SimpleNew(4, dR, NPY_DOUBLE);
+        ta = Ra ? (PyArrayObject *)PyArray_SimpleNew(3, dt, NPY_DOUBLE) : NULL;
+        na = ta ? (PyArrayObject *)PyArray_SimpleNew(1, dR, NPY_INT) : NULL;
+        if (!na) goto fail;
+        f = (const double *)PyArray_DATA(fa);
+        P = (const double *)PyArray_DATA(Pa);
+        R = (double *)PyArray_DATA(Ra);
+        t = (double *)PyArray_DATA(ta);
+        n = (int *)PyArray_DATA(na);
+        Py_BEGIN_ALLOW_THREADS
+        for (m = 0; m < M; m++) {
+            double *Rm = R + 36 * m, *tm = t + 12 * m;
+            if (variant == 0)
+                n[m] = op_kneip2011(f + 9 * m, P + 9 * m, Rm, tm);
+            else
+                n[m] = op_kneip2011_orthogonal(f + 9 * m, variant == 1 ? P + 9 * m : NULL, &g, Rm, tm);
+            for (k = 9 * n[m]; k < 36; k++) Rm[k] = NAN;
+            for (k = 3 * n[m]; k < 12; k++) tm[k] = NAN;
+        }
+        Py_END_ALLOW_THREADS
+    }
+    Py_DECREF(fa);
+    Py_DECREF(Pa);
+    return Py_BuildValue("NNN", (PyObject *)Ra, (PyObject *)ta, (PyObject *)na);
+fail:
+    Py_XDECREF(fa);
+    Py_XDECREF(Pa);
+    Py_XDECREF(Ra);
+    Py_XDECREF(ta);
+    Py_XDECREF(na);
     return NULL;
 }
 
@@ -1334,6 +1431,7 @@ static PyMethodDef core_methods[] = {
     {"bench_olae", bench_olae, METH_VARARGS, bench_olae_doc},
     {"bench_pose", bench_pose, METH_VARARGS, bench_pose_doc},
     {"bench_p3p_batch_lanes", bench_p3p_batch_lanes, METH_VARARGS, bench_p3p_batch_lanes_doc},
+    {"p3p_2011", p3p_2011, METH_VARARGS, p3p_2011_doc},
     /* ----- methods: camera ----- */
     {"undistort", core_undistort, METH_VARARGS, core_undistort_doc},
     {NULL, NULL, 0, NULL}
