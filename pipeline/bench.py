@@ -75,6 +75,10 @@ TARGETS = {"orthogonal_over_kneip_max": 0.5, "orthogonal_ns_max": 150.0,
 
 P3P_VARIANTS = ("kneip", "kneip_normalized", "kneip_orthogonal", "kneip_square")
 P3P_CODES = {"kneip": 0, "kneip_normalized": 1, "kneip_orthogonal": 2, "kneip_square": 3}
+#: the thesis's own two solvers, written as it describes them (pipeline/core/thesis/kneip2011.c):
+#: Kneip 2011 unmodified, and the tailored orthogonal solver with its per-call N, or with N = I
+THESIS_SOLVERS = {"kneip_2011": 4, "orthogonal_2011": 5, "orthogonal_2011, N = I": 6}
+THESIS_SOLVER_VARIANT = {"kneip_2011": 0, "orthogonal_2011": 1, "orthogonal_2011, N = I": 2}
 
 
 # --------------------------------------------------------------------------- configuration
@@ -393,6 +397,16 @@ def run_accuracy(cfg: Config, prog: Progress) -> dict:
             if v in ("kneip", "kneip_orthogonal"):
                 out["rows"].append({"u": u, "solver": v, "subset": "front", **_stats(err[front])})
             prog.step(f"accuracy u={u} {v}", 1)
+        from . import _core
+
+        for name, variant in THESIS_SOLVER_VARIANT.items():
+            if variant == 2:  # the same arithmetic as variant 1 on these canonical points
+                continue
+            R, t, n = _core.p3p_2011(f, np.ascontiguousarray(pts[:, :3]), 1.0, float(u), variant)
+            err = worst_corner_error(R, t, n, Rt, tt, pts)
+            out["rows"].append({"u": u, "solver": name + " (as written)", "subset": "all", **_stats(err)})
+            hist[name + " (as written)"] = _hist(err)
+            prog.step(f"accuracy u={u} {name}", 1)
         idx = np.flatnonzero(front)
         if cfg.cv_trials is not None:
             idx = idx[: cfg.cv_trials]
@@ -417,7 +431,8 @@ def accuracy_table(acc: dict, md: bool = False) -> str:
                "thesis median", "thesis mean", "thesis max"]
     rows = []
     for r in acc["rows"]:
-        th = THESIS_ACCURACY[r["u"]]["kneip"] if r["solver"] == "kneip" and r["subset"] == "all" else None
+        th = (THESIS_ACCURACY[r["u"]]["kneip"] if r["solver"] in ("kneip", "kneip_2011 (as written)")
+              and r["subset"] == "all" else None)
         name = r["solver"] + (" (in front)" if r["subset"] == "front" else "")
         rows.append([r["u"], name, r["trials"], r["misses"], _fmt(r["median"]), _fmt(r["mean"]),
                      _fmt(r["p999"]), _fmt(r["max"]),
@@ -449,6 +464,24 @@ def _time_p3p_c(f, P, u, reps, rounds, variants):
     codes = np.array([P3P_CODES[v] for v in variants], dtype=np.intc)
     ns, chk = _core.bench_p3p(f, P, 1.0, float(u), int(reps), int(rounds), codes)
     return {v: _clock_stats(ns[0, :, k], ns[1, :, k]) for k, v in enumerate(variants)}, float(chk)
+
+
+def _time_thesis_solvers(f, P, u, cfg) -> dict:
+    """The thesis's timing experiment (ch. IV.F) with its own solvers as written, beside ours, in one
+    interleaved run per mode: one problem repeated (Table 7), 100 problems (Table 8), the batch."""
+    from . import _core
+
+    ours = "kneip_orthogonal" if u != 1 else "kneip_square"
+    names = ["kneip", ours, *THESIS_SOLVERS]
+    codes = np.array([P3P_CODES.get(n, THESIS_SOLVERS.get(n)) for n in names], dtype=np.intc)
+    out = {}
+    for mode, lo, hi, reps in (("one_problem", 0, 1, cfg.p3p_reps_one // 4),
+                               ("100_problems", 0, 100, cfg.p3p_reps_many // 4), ("batch", 0, cfg.batch, 1)):
+        ns, _ = _core.bench_p3p(f[lo:hi], P[lo:hi], 1.0, float(u), int(max(reps, 1)), int(cfg.rounds), codes)
+        out[mode] = {n: _clock_stats(ns[0, :, k], ns[1, :, k]) for k, n in enumerate(names)}
+        out[mode]["reps"] = int(max(reps, 1))
+        out[mode]["size"] = int(hi - lo)
+    return out
 
 
 def _clock_stats(wall, cpu) -> dict:
@@ -505,6 +538,8 @@ def run_time(cfg: Config, prog: Progress) -> dict:
         lanes["size"] = int(cfg.batch) // 4 * 4
         res_u["lanes"] = lanes
         prog.step(f"time P3P u={u}: batch", 2)
+        res_u["thesis_solvers"] = _time_thesis_solvers(f, P, u, cfg)
+        prog.step(f"time P3P u={u}: the thesis's solvers as written", 3)
         out["p3p"][str(u)] = res_u
     # per call from Python, and a batch call from Python
     f, P, _, _ = _p3p_problems(3, max(cfg.batch, 100), seed=cfg.seed + 13)
@@ -674,6 +709,33 @@ def time_tables(t: dict, md: bool = False) -> str:
             parts.append(f"\nkneip_orthogonal / kneip, u=3, batch of {ln.get('size', '?')}, thread CPU time: "
                          f"{r1:.3f} one problem at a time, {r4:.3f} like for like in lanes "
                          f"(target <= {TARGETS['orthogonal_over_kneip_max']})")
+    rows = []
+    for u in ("3", "1"):
+        th = t["p3p"].get(u, {}).get("thesis_solvers") or {}
+        th7 = THESIS_TIME["table7"][int(u)]
+        thesis_ratio = th7.get("kneip_orthogonal", th7.get("kneip_square")) / th7["kneip"]
+        for mode in ("one_problem", "100_problems", "batch"):
+            res = th.get(mode)
+            if not res:
+                continue
+            label = {"one_problem": f"1 x {res['reps']}", "100_problems": f"100 x {res['reps']}",
+                     "batch": f"{res['size']} distinct"}[mode]
+            ours = "kneip_orthogonal" if "kneip_orthogonal" in res else "kneip_square"
+            k11 = res["kneip_2011"]["cpu_ns"]
+            rows.append([u, label, _fmt(k11, ".1f"), _fmt(res["orthogonal_2011"]["cpu_ns"], ".1f"),
+                         _fmt(res["orthogonal_2011"]["cpu_ns"] / k11, ".3f"),
+                         _fmt(res["orthogonal_2011, N = I"]["cpu_ns"] / k11, ".3f"),
+                         _fmt(res["kneip"]["cpu_ns"], ".1f"), _fmt(res[ours]["cpu_ns"], ".1f"),
+                         _fmt(res[ours]["cpu_ns"] / res["kneip"]["cpu_ns"], ".3f"),
+                         _fmt(thesis_ratio, ".2f") if mode == "one_problem" else ""])
+    if rows:
+        parts.append("\nThe thesis's experiment with its own solvers as written (pipeline/core/thesis/kneip2011.c: "
+                     "Kneip 2011 with its P1/P2 reordering, phi divisions, Table 4's expanded coefficients, "
+                     "complex Ferrari, four candidates; the tailored solver of ch. IV.A-C with its per-call N, or "
+                     "N = I), beside ours (p3p.c; u=1: kneip_square), interleaved in one run, thread CPU ns per "
+                     "solve\n")
+        parts.append(tab(["u", "problems", "kneip_2011", "orthogonal_2011", "ratio", "ratio, N = I", "kneip",
+                          "ours tailored", "ours ratio", "thesis ratio (MATLAB)"], rows))
     rows = []
     for label, res in t["olae"].items():
         for mode in ("one_problem", "100_problems"):
@@ -1414,6 +1476,13 @@ def headline(report: dict) -> list[str]:
                        f"{b['kneip_orthogonal']['cpu_ns'] / b['kneip']['cpu_ns']:.2f} (target 0.5, thesis 0.53); "
                        f"orthogonal vs normalized -{_pct_reduction(n['cpu_ns'], b['kneip_orthogonal']['cpu_ns']):.1f} %"
                        f" (thesis -42.0 %)")
+        th = tm["p3p"].get("3", {}).get("thesis_solvers", {}).get("batch")
+        if th:
+            k11 = th["kneip_2011"]["cpu_ns"]
+            out.append(f"The thesis's solvers as written, in C, {th['size']} distinct problems, u=3, thread CPU ns: "
+                       f"kneip_2011 {k11:.0f}, orthogonal_2011 {th['orthogonal_2011']['cpu_ns']:.0f} (ratio "
+                       f"{th['orthogonal_2011']['cpu_ns'] / k11:.2f}; N = I: "
+                       f"{th['orthogonal_2011, N = I']['cpu_ns'] / k11:.2f}); thesis MATLAB 0.53")
         ol = tm["olae"].get("rect u=3", {}).get("100_problems")
         if ol:
             g, t_ = ol["olae"], ol["olae_tailored"]

@@ -58,6 +58,10 @@ def test_quick_accuracy_rows_meet_solver_core_thresholds(quick_report):
     rows = rep["accuracy"]["rows"]
     seen = set()
     for r in rows:
+        if r["solver"].endswith("(as written)"):  # the thesis's solvers, unpolished: not held to #2's bars
+            assert r["median"] <= 1e-10 and r["misses"] <= 0.005 * r["trials"], r
+            seen.add((r["u"], r["solver"]))
+            continue
         if not r["solver"].startswith("kneip"):
             continue
         seen.add((r["u"], r["solver"]))
@@ -66,7 +70,8 @@ def test_quick_accuracy_rows_meet_solver_core_thresholds(quick_report):
         assert r["p999"] <= 1e-9, r
         assert r["max"] <= 1e-6, r
     assert seen == {(1, "kneip"), (1, "kneip_normalized"), (1, "kneip_orthogonal"), (1, "kneip_square"),
-                    (3, "kneip"), (3, "kneip_normalized"), (3, "kneip_orthogonal")}
+                    (3, "kneip"), (3, "kneip_normalized"), (3, "kneip_orthogonal")} | {
+                        (u, s + " (as written)") for u in (1, 3) for s in ("kneip_2011", "orthogonal_2011")}
     # OpenCV rows: the trials whose points are in front, every one of them
     for u in (1, 3):
         cv = [r for r in rows if r["u"] == u and r["solver"] == "cv2.solveP3P AP3P"]
@@ -86,6 +91,13 @@ def test_quick_time_and_noise_sections_are_complete(quick_report):
             assert len(got) == variants
             for v in got:
                 assert res[v]["ns"] > 0 and len(res[v]["ns_rounds"]) == rep["config"]["rounds"]
+        # the thesis's experiment: its solvers as written and ours, every mode, one interleaved run
+        th = t["p3p"][u]["thesis_solvers"]
+        for mode in ("one_problem", "100_problems", "batch"):
+            names = {k for k in th[mode] if isinstance(th[mode][k], dict)}
+            assert names == {"kneip", "kneip_orthogonal" if u == "3" else "kneip_square", *bench.THESIS_SOLVERS}
+            assert all(th[mode][k]["cpu_ns"] > 0 for k in names)
+    assert "The thesis's experiment with its own solvers as written" in (quick_report / "report.md").read_text()
     assert set(t["olae"]) == {"rect u=3", "rect u=1", "3U box, 8 points"}
     assert "orthogonal_over_kneip" in t["headline"] and "olae_tailored_over_general" in t["headline"]
     nz = rep["noise"]
