@@ -641,6 +641,12 @@ def _time_headline(t: dict) -> dict:
     return h
 
 
+def _mode_label(mode: str, res: dict) -> str:
+    """How a timing mode's problems are counted: one repeated, 100 repeated, or a batch of distinct ones."""
+    return {"one_problem": f"1 x {res.get('reps', '?')}", "100_problems": f"100 x {res.get('reps', '?')}",
+            "batch": f"{res.get('size', '?')} distinct"}[mode]
+
+
 def time_tables(t: dict, md: bool = False) -> str:
     tab = _md_table if md else _table
     parts = []
@@ -654,8 +660,7 @@ def time_tables(t: dict, md: bool = False) -> str:
             res = res_u.get(mode)
             if not res:
                 continue
-            label = {"one_problem": f"1 x {res.get('reps', '?')}", "100_problems": f"100 x {res.get('reps', '?')}",
-                     "batch": f"{res.get('size', '?')} distinct"}[mode]
+            label = _mode_label(mode, res)
             for v in P3P_VARIANTS:
                 if v not in res:
                     continue
@@ -718,8 +723,7 @@ def time_tables(t: dict, md: bool = False) -> str:
             res = th.get(mode)
             if not res:
                 continue
-            label = {"one_problem": f"1 x {res['reps']}", "100_problems": f"100 x {res['reps']}",
-                     "batch": f"{res['size']} distinct"}[mode]
+            label = _mode_label(mode, res)
             ours = "kneip_orthogonal" if "kneip_orthogonal" in res else "kneip_square"
             k11 = res["kneip_2011"]["cpu_ns"]
             rows.append([u, label, _fmt(k11, ".1f"), _fmt(res["orthogonal_2011"]["cpu_ns"], ".1f"),
