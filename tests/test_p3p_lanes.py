@@ -242,6 +242,16 @@ int main(int argc, char **argv)
 """
 
 
+def _compiler(name):
+    """The C compiler to build a harness with: the system's cc, or Clang when it is installed.  Clang
+    is worth its own run: it contracts a * b + c into an FMA unless the source says not to, which
+    would break the bit-for-bit equality wherever FMA exists (x86-64-v3, any aarch64)."""
+    cc = shutil.which("cc") or shutil.which("gcc") if name == "cc" else shutil.which(name)
+    if cc is None:
+        pytest.skip(f"no {name}")
+    return cc
+
+
 def _cpu_has(*flags):
     try:
         text = open("/proc/cpuinfo").read()
@@ -255,12 +265,11 @@ def _cpu_has(*flags):
     ["-DOP_NO_CLONES", "-march=x86-64-v3"],  # the AVX2 code
     ["-DOP_GN_TOL=0"],  # every candidate takes the Gauss-Newton path, in both solvers
 ])
-def test_each_code_path_equals_the_one_problem_solver_in_c(tmp_path, flags):
+@pytest.mark.parametrize("compiler", ["cc", "clang"])
+def test_each_code_path_equals_the_one_problem_solver_in_c(tmp_path, flags, compiler):
     """The lane routine and the one-problem solvers compiled together in a small C program, as
     setup.py compiles them (-std=c99 -O2 -fno-math-errno), once per code path."""
-    cc = shutil.which("cc") or shutil.which("gcc")
-    if cc is None:
-        pytest.skip("no C compiler")
+    cc = _compiler(compiler)
     if "-march=x86-64-v3" in flags and not _cpu_has("avx2", "fma", "bmi2"):
         pytest.skip("CPU without x86-64-v3")
     M = 12_000
@@ -542,10 +551,9 @@ int main(int argc, char **argv)
     ["-DOP_NO_CLONES", "-march=x86-64-v3"],
     ["-DOP_GN_TOL=0"],
 ])
-def test_each_code_path_of_the_general_lanes_equals_the_one_problem_solver_in_c(tmp_path, flags):
-    cc = shutil.which("cc") or shutil.which("gcc")
-    if cc is None:
-        pytest.skip("no C compiler")
+@pytest.mark.parametrize("compiler", ["cc", "clang"])
+def test_each_code_path_of_the_general_lanes_equals_the_one_problem_solver_in_c(tmp_path, flags, compiler):
+    cc = _compiler(compiler)
     if "-march=x86-64-v3" in flags and not _cpu_has("avx2", "fma", "bmi2"):
         pytest.skip("CPU without x86-64-v3")
     M = 12_000

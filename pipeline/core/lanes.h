@@ -8,9 +8,11 @@
  * lanes are a faster schedule of the same arithmetic, not a second method.
  *
  * Vectorising sqrt needs -fno-math-errno (setup.py passes it); without it the code is still correct,
- * only scalar.  On x86-64 with GCC or Clang and glibc, OP_LANES_CLONES builds a function twice (baseline
- * SSE2 and x86-64-v3: AVX2, FMA) and picks one at load time from the CPU; elsewhere (or with
- * -DOP_NO_CLONES) it is empty and the lanes are built for the compiler's target alone.
+ * only scalar.  On x86-64 with GCC (or Clang >= 18) and glibc, OP_LANES_CLONES builds a function
+ * twice (baseline SSE2 and x86-64-v3: AVX2, FMA) and picks one at load time from the CPU; elsewhere
+ * (or with -DOP_NO_CLONES) it is empty and the lanes are built for the compiler's target alone.
+ * Under Clang every core file says `STDC FP_CONTRACT OFF`: Clang contracts by default wherever FMA
+ * exists (any aarch64, x86-64-v3), and then the lanes and the one-frame code would round differently.
  */
 #ifndef OP_LANES_H
 #define OP_LANES_H
@@ -20,9 +22,15 @@
 /* any C library header: glibc's defines __GLIBC__ (target_clones needs its IFUNC support; musl has none) */
 #include <limits.h>
 
-#if defined(__GNUC__) && defined(__x86_64__) && defined(__ELF__) && defined(__GLIBC__) && !defined(OP_NO_CLONES)
+/* not Clang before 18: it names the dispatcher "f.ifunc", so a caller in another file finds no "f"
+ * (undefined reference), its resolver never picks "arch=x86-64-v3", and it rejects
+ * __builtin_cpu_supports("x86-64-v3"); there the lanes are built for the compiler's target alone */
+#if defined(__GNUC__) && (!defined(__clang__) || __clang_major__ >= 18) && defined(__x86_64__) && \
+    defined(__ELF__) && defined(__GLIBC__) && !defined(OP_NO_CLONES)
+#define OP_LANES_CLONED 1
 #define OP_LANES_CLONES __attribute__((target_clones("arch=x86-64-v3", "default")))
 #else
+#define OP_LANES_CLONED 0
 #define OP_LANES_CLONES
 #endif
 

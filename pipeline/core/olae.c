@@ -1,4 +1,10 @@
 /* OLAE point-cloud attitude + translation; see olae.h for the method. */
+/* no a * b + c -> fma: the lanes (p3p_lanes.c, pose_lanes.c) are asserted bit for bit equal to this
+ * file, so both must round every product.  ISO C's default under GCC's -std=c99; Clang contracts within
+ * an expression unless told, wherever FMA exists (any aarch64, x86-64 with -march=x86-64-v3 or native) */
+#if defined(__clang__)
+#pragma STDC FP_CONTRACT OFF
+#endif
 #include "olae.h"
 #include "sym3.h"
 

@@ -1,5 +1,11 @@
 /* Pose stage: triple choice, tailored P3P, disambiguation, OLAE, object-space Newton step, optional
  * Gauss-Newton; see pose.h. */
+/* no a * b + c -> fma: the lanes (p3p_lanes.c, pose_lanes.c) are asserted bit for bit equal to this
+ * file, so both must round every product.  ISO C's default under GCC's -std=c99; Clang contracts within
+ * an expression unless told, wherever FMA exists (any aarch64, x86-64 with -march=x86-64-v3 or native) */
+#if defined(__clang__)
+#pragma STDC FP_CONTRACT OFF
+#endif
 #include "pose.h"
 
 #include <math.h>

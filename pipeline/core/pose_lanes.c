@@ -17,9 +17,10 @@
 /* GCC vectorises few of the lane loops at -O2 (412 packed against 635 scalar arithmetic instructions in
  * the AVX2 clone; 1,684 against 546 at -O3), and none whose selects have floating-point arms while it
  * must assume they can trap (-ftrapping-math).  Nothing here reads the exception flags, and neither
- * option changes a value (no contraction: -std=c99; no reassociation). */
+ * option changes a value (no reassociation); "fp-contract=off" keeps products rounded even in GNU C
+ * mode, where GCC would otherwise contract them into FMAs (ISO -std=c99 already does not). */
 #if defined(__GNUC__) && !defined(__clang__)
-#pragma GCC optimize("O3", "no-trapping-math")
+#pragma GCC optimize("O3", "no-trapping-math", "fp-contract=off")
 #endif
 /* as in p3p_lanes.c: Clang would contract a * b + c into an FMA in the AVX2 clone, where pose.c's
  * baseline code rounds the product */
@@ -711,10 +712,12 @@ void op_estimate_pose_batch(const op_pose_target *tg, const double *f, const uns
 
 const char *op_lanes_build(void)
 {
-#if defined(__GNUC__) && defined(__x86_64__) && defined(__ELF__) && defined(__GLIBC__) && !defined(OP_NO_CLONES)
+#if OP_LANES_CLONED
     /* the test the clones' resolver makes */
     __builtin_cpu_init();
     if (__builtin_cpu_supports("x86-64-v3")) return "x86-64-v3";
+#elif defined(__x86_64__) && defined(__AVX2__) && defined(__FMA__)
+    return "x86-64-v3"; /* no clones, built for it (-march=x86-64-v3 or later) */
 #endif
     return "baseline";
 }
