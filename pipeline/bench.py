@@ -481,7 +481,27 @@ def _time_thesis_solvers(f, P, u, cfg) -> dict:
         out[mode] = {n: _clock_stats(ns[0, :, k], ns[1, :, k]) for k, n in enumerate(names)}
         out[mode]["reps"] = int(max(reps, 1))
         out[mode]["size"] = int(hi - lo)
+    out["interpreted"] = _time_thesis_solvers_interpreted(f, P, u, cfg)
     return out
+
+
+def _time_thesis_solvers_interpreted(f, P, u, cfg) -> dict:
+    """The same two solvers transcribed to plain Python (pipeline/kneip2011.py), alternated round by
+    round: what an interpreter's cost per operation does to their ratio (the thesis timed MATLAB)."""
+    from . import kneip2011
+
+    count = min(300 if not cfg.quick else 30, len(f))
+    fl, Pl = f[:count].tolist(), P[:count].tolist()
+    geom = kneip2011.orthogonal_geometry(1.0, float(u))
+    runs = {"kneip_2011": lambda: [kneip2011.kneip_2011(a, b) for a, b in zip(fl, Pl)],
+            "orthogonal_2011": lambda: [kneip2011.orthogonal_2011(a, b, geom) for a, b in zip(fl, Pl)]}
+    best = {name: math.inf for name in runs}
+    for _ in range(cfg.rounds):
+        for name, run in runs.items():
+            t0 = time.process_time_ns()
+            run()
+            best[name] = min(best[name], (time.process_time_ns() - t0) / count)
+    return {"problems": count, "rounds": cfg.rounds, **{name: {"cpu_ns": ns} for name, ns in best.items()}}
 
 
 def _clock_stats(wall, cpu) -> dict:
@@ -732,12 +752,19 @@ def time_tables(t: dict, md: bool = False) -> str:
                          _fmt(res["kneip"]["cpu_ns"], ".1f"), _fmt(res[ours]["cpu_ns"], ".1f"),
                          _fmt(res[ours]["cpu_ns"] / res["kneip"]["cpu_ns"], ".3f"),
                          _fmt(thesis_ratio, ".2f") if mode == "one_problem" else ""])
+        py = th.get("interpreted")
+        if py:
+            k11 = py["kneip_2011"]["cpu_ns"]
+            rows.append([u, f"{py['problems']} distinct, plain Python", _fmt(k11 / 1000, ".1f") + " us",
+                         _fmt(py["orthogonal_2011"]["cpu_ns"] / 1000, ".1f") + " us",
+                         _fmt(py["orthogonal_2011"]["cpu_ns"] / k11, ".3f"), "", "", "", "", ""])
     if rows:
         parts.append("\nThe thesis's experiment with its own solvers as written (pipeline/core/thesis/kneip2011.c: "
                      "Kneip 2011 with its P1/P2 reordering, phi divisions, Table 4's expanded coefficients, "
                      "complex Ferrari, four candidates; the tailored solver of ch. IV.A-C with its per-call N, or "
                      "N = I), beside ours (p3p.c; u=1: kneip_square), interleaved in one run, thread CPU ns per "
-                     "solve\n")
+                     "solve; 'plain Python': the same two transcribed to CPython (pipeline/kneip2011.py), "
+                     "process CPU time, best of the rounds\n")
         parts.append(tab(["u", "problems", "kneip_2011", "orthogonal_2011", "ratio", "ratio, N = I", "kneip",
                           "ours tailored", "ours ratio", "thesis ratio (MATLAB)"], rows))
     rows = []
@@ -1483,10 +1510,13 @@ def headline(report: dict) -> list[str]:
         th = tm["p3p"].get("3", {}).get("thesis_solvers", {}).get("batch")
         if th:
             k11 = th["kneip_2011"]["cpu_ns"]
+            py = tm["p3p"]["3"]["thesis_solvers"].get("interpreted")
+            pyr = (f"; in plain Python {py['orthogonal_2011']['cpu_ns'] / py['kneip_2011']['cpu_ns']:.2f}"
+                   if py else "")
             out.append(f"The thesis's solvers as written, in C, {th['size']} distinct problems, u=3, thread CPU ns: "
                        f"kneip_2011 {k11:.0f}, orthogonal_2011 {th['orthogonal_2011']['cpu_ns']:.0f} (ratio "
                        f"{th['orthogonal_2011']['cpu_ns'] / k11:.2f}; N = I: "
-                       f"{th['orthogonal_2011, N = I']['cpu_ns'] / k11:.2f}); thesis MATLAB 0.53")
+                       f"{th['orthogonal_2011, N = I']['cpu_ns'] / k11:.2f}{pyr}); thesis MATLAB 0.53")
         ol = tm["olae"].get("rect u=3", {}).get("100_problems")
         if ol:
             g, t_ = ol["olae"], ol["olae_tailored"]

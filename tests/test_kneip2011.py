@@ -112,3 +112,34 @@ def test_builds_standalone_c99(tmp_path):
                           "-o", str(tmp_path / "k.o")], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     assert "malloc" not in open(src).read() and "Python.h" not in open(src).read()
+
+
+@pytest.mark.parametrize("u", [1.0, 3.0])
+def test_plain_python_transcription_equals_the_c(u):
+    """pipeline/kneip2011.py, which the bench times in the interpreter, is the C code step for step:
+    the same candidates in the same order (spurious ones included, whose values are ill-conditioned:
+    hence 1e-6, not rounding)."""
+    from pipeline import kneip2011
+
+    tr = thesis_trials(300, u, seed=16)
+    f = np.ascontiguousarray(tr["bearings"])
+    P = np.ascontiguousarray(tr["points"][:, :3])
+    geom = kneip2011.orthogonal_geometry(1.0, u)
+    for variant, solve in ((0, lambda a, b: kneip2011.kneip_2011(a, b)),
+                           (1, lambda a, b: kneip2011.orthogonal_2011(a, b, geom))):
+        R, t, n = _core.p3p_2011(f, P, 1.0, u, variant)
+        for i in range(len(f)):
+            cands = solve(f[i].tolist(), P[i].tolist())
+            assert len(cands) == n[i]
+            for j, (Rp, tp) in enumerate(cands):
+                np.testing.assert_allclose(np.array(Rp), R[i, j], atol=1e-6)
+                np.testing.assert_allclose(np.array(tp), t[i, j], atol=1e-6 * (1 + np.abs(t[i, j]).max()))
+
+
+def test_plain_python_degenerate_problem_gives_no_candidates():
+    from pipeline import kneip2011
+
+    f = [[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.1, 0.995]]  # f1 == f2: cot(beta) divides by zero
+    P = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 3.0, 0.0]]
+    assert kneip2011.kneip_2011(f, P) == []
+    assert kneip2011.orthogonal_2011(f, P, kneip2011.orthogonal_geometry(1.0, 3.0)) == []
