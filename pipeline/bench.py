@@ -78,7 +78,8 @@ P3P_CODES = {"kneip": 0, "kneip_normalized": 1, "kneip_orthogonal": 2, "kneip_sq
 #: the thesis's own two solvers, written as it describes them (pipeline/core/thesis/kneip2011.c):
 #: Kneip 2011 unmodified, and the tailored orthogonal solver with its per-call N, or with N = I
 THESIS_SOLVERS = {"kneip_2011": 4, "orthogonal_2011": 5, "orthogonal_2011, N = I": 6}
-THESIS_SOLVER_VARIANT = {"kneip_2011": 0, "orthogonal_2011": 1, "orthogonal_2011, N = I": 2}
+#: the same three as _core.p3p_2011's variant numbers (the bench codes less 4)
+THESIS_SOLVER_VARIANT = {name: code - THESIS_SOLVERS["kneip_2011"] for name, code in THESIS_SOLVERS.items()}
 
 
 # --------------------------------------------------------------------------- configuration
@@ -366,7 +367,7 @@ def _hist(err: np.ndarray) -> list[int]:
 def run_accuracy(cfg: Config, prog: Progress) -> dict:
     import cv2
 
-    from . import p3p
+    from . import _core, p3p
     from .protocol import thesis_trials, worst_corner_error
 
     out = {"protocol": "thesis ch. III.B via pipeline.protocol.thesis_trials; error = worst corner distance "
@@ -397,8 +398,6 @@ def run_accuracy(cfg: Config, prog: Progress) -> dict:
             if v in ("kneip", "kneip_orthogonal"):
                 out["rows"].append({"u": u, "solver": v, "subset": "front", **_stats(err[front])})
             prog.step(f"accuracy u={u} {v}", 1)
-        from . import _core
-
         for name, variant in THESIS_SOLVER_VARIANT.items():
             if variant == 2:  # the same arithmetic as variant 1 on these canonical points
                 continue
@@ -475,6 +474,7 @@ def _time_thesis_solvers(f, P, u, cfg) -> dict:
     names = ["kneip", ours, *THESIS_SOLVERS]
     codes = np.array([P3P_CODES.get(n, THESIS_SOLVERS.get(n)) for n in names], dtype=np.intc)
     out = {}
+    # a quarter of the other tables' repetitions: five solvers here, two of them twice as slow as ours
     for mode, lo, hi, reps in (("one_problem", 0, 1, cfg.p3p_reps_one // 4),
                                ("100_problems", 0, 100, cfg.p3p_reps_many // 4), ("batch", 0, cfg.batch, 1)):
         ns, _ = _core.bench_p3p(f[lo:hi], P[lo:hi], 1.0, float(u), int(max(reps, 1)), int(cfg.rounds), codes)

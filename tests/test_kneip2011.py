@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from pipeline import _core
+from pipeline.bench import THESIS_SOLVER_VARIANT as VARIANTS
 from pipeline.bench import THESIS_SOLVERS
 from pipeline.protocol import thesis_trials, worst_corner_error
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-VARIANTS = {"kneip_2011": 0, "orthogonal_2011": 1, "orthogonal_2011, N = I": 2}
 
 
 def _solve(variant, tr, u, a=1.0):
