@@ -1649,7 +1649,8 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "bench", help="solver accuracy and timing study (thesis Tables 2-3, 7-10; ch. V.H noise study)",
         description=("Re-measure the thesis's tables in compiled code, beside OpenCV: P3P accuracy (Tables 2, 3), "
-                     "solver time timed inside C (Tables 7-10), the ch. V.H noise study (P3P, OLAE, "
+                     "solver time timed inside C (Tables 7-10; the thesis's own two solvers, written as it "
+                     "describes them, timed beside ours), the ch. V.H noise study (P3P, OLAE, "
                      "Gauss-Newton vs OpenCV, ESA SPEED score) and the pose stage end to end. "
                      "Prints tables; --out writes report.md, report.json and PNG plots."))
     p.add_argument("--only", metavar="PARTS", default=None,
