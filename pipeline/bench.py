@@ -1434,6 +1434,11 @@ def _plots(report: dict, folder: str) -> list[str]:
                     labels.append(f"{v} u={u}")
                     wall.append(r["ns"])
                     cpu.append(r["cpu_ns"])
+        for v, r in tm["p3p"]["3"].get("thesis_solvers", {}).get("batch", {}).items():
+            if v in THESIS_SOLVERS:  # the thesis's solvers as written, same problems
+                labels.append(f"{v} (as written) u=3")
+                wall.append(r["ns"])
+                cpu.append(r["cpu_ns"])
         for k, r in tm["olae"].items():
             if r.get("100_problems"):
                 for name in ("olae", "olae_tailored"):
