@@ -801,6 +801,49 @@ enum {
         }                                                             \
     }
 
+/* The arguments bench_p3p and bench_p3p_batch_lanes share, "OOddnnO": bearings, points (M, 3, 3) with
+ * the same M, a, b, reps, rounds >= 1, and 1 to OP_BENCH_MAX_SOLVERS solver codes in 0..max_code.
+ * Returns 1 with the three arrays set (new references), or 0 with a Python error and none held. */
+static int op_bench_p3p_args(PyObject *args, int max_code, PyArrayObject **fa, PyArrayObject **Pa,
+                             PyArrayObject **sa, double *a, double *b, Py_ssize_t *reps, Py_ssize_t *rounds)
+{
+    PyObject *fo, *Po, *so;
+    npy_intp tail33[2] = {3, 3};
+    npy_intp k;
+    *fa = *Pa = *sa = NULL;
+    if (!PyArg_ParseTuple(args, "OOddnnO", &fo, &Po, a, b, reps, rounds, &so)) return 0;
+    if (*reps < 1 || *rounds < 1) {
+        PyErr_SetString(PyExc_ValueError, "reps and rounds must be >= 1");
+        return 0;
+    }
+    *fa = op_bench_array(fo, 3, tail33, "bearings");
+    *Pa = *fa ? op_bench_array(Po, 3, tail33, "points") : NULL;
+    *sa = *Pa ? (PyArrayObject *)PyArray_FROMANY(so, NPY_INT, 1, 1, NPY_ARRAY_IN_ARRAY) : NULL;
+    if (!*sa) goto fail;
+    if (PyArray_DIM(*Pa, 0) != PyArray_DIM(*fa, 0)) {
+        PyErr_SetString(PyExc_ValueError, "bearings and points: different batch sizes");
+        goto fail;
+    }
+    if (PyArray_DIM(*sa, 0) < 1 || PyArray_DIM(*sa, 0) > OP_BENCH_MAX_SOLVERS) {
+        PyErr_SetString(PyExc_ValueError, "solvers: 1 to 8 codes");
+        goto fail;
+    }
+    for (k = 0; k < PyArray_DIM(*sa, 0); k++) {
+        const int code = ((const int *)PyArray_DATA(*sa))[k];
+        if (code < 0 || code > max_code) {
+            PyErr_Format(PyExc_ValueError, "solvers: codes 0..%d", max_code);
+            goto fail;
+        }
+    }
+    return 1;
+fail:
+    Py_XDECREF(*fa);
+    Py_XDECREF(*Pa);
+    Py_XDECREF(*sa);
+    *fa = *Pa = *sa = NULL;
+    return 0;
+}
+
 PyDoc_STRVAR(bench_p3p_doc,
 "bench_p3p(bearings, points, a, b, reps, rounds, solvers) -> (ns, checksum)\n\n"
 "bearings, points: (M, 3, 3) float64.  For each of `rounds` rounds and each\n"
@@ -813,25 +856,12 @@ PyDoc_STRVAR(bench_p3p_doc,
 
 static PyObject *bench_p3p(PyObject *self, PyObject *args)
 {
-    PyObject *fo, *Po, *so;
     double a, b;
     Py_ssize_t reps, rounds;
-    npy_intp tail33[2] = {3, 3};
-    PyArrayObject *fa = NULL, *Pa = NULL, *sa = NULL, *out = NULL;
+    PyArrayObject *fa, *Pa, *sa, *out = NULL;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OOddnnO", &fo, &Po, &a, &b, &reps, &rounds, &so)) return NULL;
-    if (reps < 1 || rounds < 1) {
-        PyErr_SetString(PyExc_ValueError, "reps and rounds must be >= 1");
+    if (!op_bench_p3p_args(args, OPB_ORTHOGONAL_2011_CANONICAL, &fa, &Pa, &sa, &a, &b, &reps, &rounds))
         return NULL;
-    }
-    fa = op_bench_array(fo, 3, tail33, "bearings");
-    Pa = fa ? op_bench_array(Po, 3, tail33, "points") : NULL;
-    sa = Pa ? (PyArrayObject *)PyArray_FROMANY(so, NPY_INT, 1, 1, NPY_ARRAY_IN_ARRAY) : NULL;
-    if (!sa) goto fail;
-    if (PyArray_DIM(Pa, 0) != PyArray_DIM(fa, 0)) {
-        PyErr_SetString(PyExc_ValueError, "bearings and points: different batch sizes");
-        goto fail;
-    }
     {
         const npy_intp M = PyArray_DIM(fa, 0);
         const int K = (int)PyArray_DIM(sa, 0);
@@ -842,18 +872,8 @@ static PyObject *bench_p3p(PyObject *self, PyObject *args)
         double *res, chk = 0.0;
         op_orthogonal_geometry g;
         op_kneip2011_geometry g2011;
-        int k, bad = 0;
+        int k;
         Py_ssize_t r;
-        if (K < 1 || K > OP_BENCH_MAX_SOLVERS) {
-            PyErr_SetString(PyExc_ValueError, "solvers: 1 to 8 codes");
-            goto fail;
-        }
-        for (k = 0; k < K; k++)
-            if (codes[k] < 0 || codes[k] > OPB_ORTHOGONAL_2011_CANONICAL) bad = 1;
-        if (bad) {
-            PyErr_SetString(PyExc_ValueError, "solvers: codes 0..6");
-            goto fail;
-        }
         if (!op_orthogonal_geometry_init(&g, a, b) || !op_kneip2011_geometry_init(&g2011, a, b)) {
             PyErr_SetString(PyExc_ValueError, "a and b must be positive and finite");
             goto fail;
@@ -1199,25 +1219,11 @@ PyDoc_STRVAR(bench_p3p_batch_lanes_doc,
 
 static PyObject *bench_p3p_batch_lanes(PyObject *self, PyObject *args)
 {
-    PyObject *fo, *Po, *so;
     double a, b;
     Py_ssize_t reps, rounds;
-    npy_intp tail33[2] = {3, 3};
-    PyArrayObject *fa = NULL, *Pa = NULL, *sa = NULL, *pfa = NULL, *pPa = NULL, *out = NULL;
+    PyArrayObject *fa, *Pa, *sa, *pfa = NULL, *pPa = NULL, *out = NULL;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OOddnnO", &fo, &Po, &a, &b, &reps, &rounds, &so)) return NULL;
-    if (reps < 1 || rounds < 1) {
-        PyErr_SetString(PyExc_ValueError, "reps and rounds must be >= 1");
-        return NULL;
-    }
-    fa = op_bench_array(fo, 3, tail33, "bearings");
-    Pa = fa ? op_bench_array(Po, 3, tail33, "points") : NULL;
-    sa = Pa ? (PyArrayObject *)PyArray_FROMANY(so, NPY_INT, 1, 1, NPY_ARRAY_IN_ARRAY) : NULL;
-    if (!sa) goto fail;
-    if (PyArray_DIM(Pa, 0) != PyArray_DIM(fa, 0)) {
-        PyErr_SetString(PyExc_ValueError, "bearings and points: different batch sizes");
-        goto fail;
-    }
+    if (!op_bench_p3p_args(args, OPB_KNEIP_SQUARE, &fa, &Pa, &sa, &a, &b, &reps, &rounds)) return NULL;
     if (PyArray_DIM(fa, 0) < OP_LANES) {
         PyErr_SetString(PyExc_ValueError, "bearings: at least 4 problems");
         goto fail;
@@ -1231,19 +1237,9 @@ static PyObject *bench_p3p_batch_lanes(PyObject *self, PyObject *args)
         double *res, *pf, *pP, chk = 0.0;
         op_orthogonal_geometry g, gs;
         const op_orthogonal_geometry *gpo[OP_LANES], *gps[OP_LANES];
-        int sqo[OP_LANES], sqs[OP_LANES], l, k, bad = 0;
+        int sqo[OP_LANES], sqs[OP_LANES], l, k;
         Py_ssize_t r;
         npy_intp gi, c;
-        if (K < 1 || K > OP_BENCH_MAX_SOLVERS) {
-            PyErr_SetString(PyExc_ValueError, "solvers: 1 to 8 codes");
-            goto fail;
-        }
-        for (k = 0; k < K; k++)
-            if (codes[k] < 0 || codes[k] > 3) bad = 1;
-        if (bad) {
-            PyErr_SetString(PyExc_ValueError, "solvers: codes 0..3");
-            goto fail;
-        }
         if (!op_orthogonal_geometry_init(&g, a, b) || !op_orthogonal_geometry_init(&gs, a, a)) {
             PyErr_SetString(PyExc_ValueError, "a and b must be positive and finite");
             goto fail;
