@@ -169,12 +169,39 @@ fail:
  */
 #include "p3p_lanes.h"
 
-/* the test bindings' output: lanes m0 .. m0 + OP_LANES - 1 (those < M) of a lanes P3P call, NaN in the
- * slots that hold no candidate */
-static void lanes_unpack(npy_intp m0, npy_intp M, double R[4][9][OP_LANES], double t[4][3][OP_LANES],
-                         double valid[4][OP_LANES], const int n[OP_LANES], const int scalar[OP_LANES], double *Ro,
-                         double *to, npy_bool *vo, npy_intp *no, npy_bool *so)
+/* the test bindings' outputs: R (M,4,3,3), t (M,4,3), valid (M,4), n (M,), scalar (M,) */
+typedef struct {
+    PyArrayObject *R, *t, *valid, *n, *scalar;
+} lanes_out;
+
+/* 1 with all five allocated, else 0 with none held (and a Python error set) */
+static int lanes_out_new(lanes_out *o, npy_intp M)
 {
+    npy_intp dims[4] = {M, 4, 3, 3};
+    o->R = (PyArrayObject *)PyArray_SimpleNew(4, dims, NPY_DOUBLE);
+    o->t = (PyArrayObject *)PyArray_SimpleNew(3, dims, NPY_DOUBLE);
+    o->valid = (PyArrayObject *)PyArray_SimpleNew(2, dims, NPY_BOOL);
+    o->n = (PyArrayObject *)PyArray_SimpleNew(1, dims, NPY_INTP);
+    o->scalar = (PyArrayObject *)PyArray_SimpleNew(1, dims, NPY_BOOL);
+    if (o->R && o->t && o->valid && o->n && o->scalar) return 1;
+    Py_XDECREF(o->R);
+    Py_XDECREF(o->t);
+    Py_XDECREF(o->valid);
+    Py_XDECREF(o->n);
+    Py_XDECREF(o->scalar);
+    o->R = o->t = o->valid = o->n = o->scalar = NULL;
+    return 0;
+}
+
+/* lanes m0 .. m0 + OP_LANES - 1 (those < M) of a lanes P3P call into o, NaN in the slots that hold no
+ * candidate */
+static void lanes_unpack(npy_intp m0, npy_intp M, double R[4][9][OP_LANES], double t[4][3][OP_LANES],
+                         double valid[4][OP_LANES], const int n[OP_LANES], const int scalar[OP_LANES],
+                         const lanes_out *o)
+{
+    double *Ro = (double *)PyArray_DATA(o->R), *to = (double *)PyArray_DATA(o->t);
+    npy_bool *vo = (npy_bool *)PyArray_DATA(o->valid), *so = (npy_bool *)PyArray_DATA(o->scalar);
+    npy_intp *no = (npy_intp *)PyArray_DATA(o->n);
     int l, s, k;
     for (l = 0; l < OP_LANES && m0 + l < M; l++) {
         const npy_intp m = m0 + l;
@@ -199,8 +226,8 @@ static PyObject *core_p3p_canonical_lanes(PyObject *self, PyObject *args)
 {
     PyObject *fo, *ao, *bo, *so;
     PyArrayObject *fa = NULL, *aa = NULL, *ba = NULL, *sa = NULL;
-    PyArrayObject *Ra = NULL, *ta = NULL, *va = NULL, *na = NULL, *sca = NULL;
-    npy_intp M, dims[4];
+    lanes_out o = {NULL, NULL, NULL, NULL, NULL};
+    npy_intp M;
     (void)self;
     if (!PyArg_ParseTuple(args, "OOOO", &fo, &ao, &bo, &so)) return NULL;
     fa = (PyArrayObject *)PyArray_FROMANY(fo, NPY_DOUBLE, 3, 3, NPY_ARRAY_IN_ARRAY);
@@ -214,20 +241,12 @@ static PyObject *core_p3p_canonical_lanes(PyObject *self, PyObject *args)
         PyErr_SetString(PyExc_ValueError, "p3p_canonical_lanes: f must be (M, 3, 3) and a, b, square (M,)");
         goto fail;
     }
-    dims[0] = M; dims[1] = 4; dims[2] = 3; dims[3] = 3;
-    Ra = (PyArrayObject *)PyArray_SimpleNew(4, dims, NPY_DOUBLE);
-    ta = (PyArrayObject *)PyArray_SimpleNew(3, dims, NPY_DOUBLE);
-    va = (PyArrayObject *)PyArray_SimpleNew(2, dims, NPY_BOOL);
-    na = (PyArrayObject *)PyArray_SimpleNew(1, dims, NPY_INTP);
-    sca = (PyArrayObject *)PyArray_SimpleNew(1, dims, NPY_BOOL);
-    if (!Ra || !ta || !va || !na || !sca) goto fail;
+    if (!lanes_out_new(&o, M)) goto fail;
     {
         const double *f = (const double *)PyArray_DATA(fa), *A = (const double *)PyArray_DATA(aa),
                      *B = (const double *)PyArray_DATA(ba);
         const int *sq = (const int *)PyArray_DATA(sa);
-        double *Ro = (double *)PyArray_DATA(Ra), *to = (double *)PyArray_DATA(ta);
-        npy_bool *vo = (npy_bool *)PyArray_DATA(va), *so_ = (npy_bool *)PyArray_DATA(sca);
-        npy_intp *no = (npy_intp *)PyArray_DATA(na), m0;
+        npy_intp m0;
         Py_BEGIN_ALLOW_THREADS
         for (m0 = 0; m0 < M; m0 += OP_LANES) {
             double fl[9][OP_LANES], R[4][9][OP_LANES], t[4][3][OP_LANES], valid[4][OP_LANES];
@@ -242,7 +261,7 @@ static PyObject *core_p3p_canonical_lanes(PyObject *self, PyObject *args)
                 gp[l] = &geo[l];
             }
             op_p3p_canonical_lanes((const double(*)[OP_LANES])fl, gp, square, R, t, valid, n, scalar);
-            lanes_unpack(m0, M, R, t, valid, n, scalar, Ro, to, vo, no, so_);
+            lanes_unpack(m0, M, R, t, valid, n, scalar, &o);
         }
         Py_END_ALLOW_THREADS
     }
@@ -250,17 +269,12 @@ static PyObject *core_p3p_canonical_lanes(PyObject *self, PyObject *args)
     Py_DECREF(aa);
     Py_DECREF(ba);
     Py_DECREF(sa);
-    return Py_BuildValue("NNNNN", Ra, ta, va, na, sca);
+    return Py_BuildValue("NNNNN", o.R, o.t, o.valid, o.n, o.scalar);
 fail:
     Py_XDECREF(fa);
     Py_XDECREF(aa);
     Py_XDECREF(ba);
     Py_XDECREF(sa);
-    Py_XDECREF(Ra);
-    Py_XDECREF(ta);
-    Py_XDECREF(va);
-    Py_XDECREF(na);
-    Py_XDECREF(sca);
     return NULL;
 }
 /*
@@ -278,8 +292,9 @@ static PyObject *core_p3p_general_lanes(PyObject *self, PyObject *args)
 {
     PyObject *fo, *Po;
     int normalized;
-    PyArrayObject *fa = NULL, *Pa = NULL, *Ra = NULL, *ta = NULL, *va = NULL, *na = NULL, *sca = NULL;
-    npy_intp M, dims[4];
+    PyArrayObject *fa = NULL, *Pa = NULL;
+    lanes_out o = {NULL, NULL, NULL, NULL, NULL};
+    npy_intp M;
     (void)self;
     if (!PyArg_ParseTuple(args, "OOp", &fo, &Po, &normalized)) return NULL;
     fa = (PyArrayObject *)PyArray_FROMANY(fo, NPY_DOUBLE, 3, 3, NPY_ARRAY_IN_ARRAY);
@@ -291,18 +306,10 @@ static PyObject *core_p3p_general_lanes(PyObject *self, PyObject *args)
         PyErr_SetString(PyExc_ValueError, "p3p_general_lanes: f and P must be (M, 3, 3)");
         goto fail;
     }
-    dims[0] = M; dims[1] = 4; dims[2] = 3; dims[3] = 3;
-    Ra = (PyArrayObject *)PyArray_SimpleNew(4, dims, NPY_DOUBLE);
-    ta = (PyArrayObject *)PyArray_SimpleNew(3, dims, NPY_DOUBLE);
-    va = (PyArrayObject *)PyArray_SimpleNew(2, dims, NPY_BOOL);
-    na = (PyArrayObject *)PyArray_SimpleNew(1, dims, NPY_INTP);
-    sca = (PyArrayObject *)PyArray_SimpleNew(1, dims, NPY_BOOL);
-    if (!Ra || !ta || !va || !na || !sca) goto fail;
+    if (!lanes_out_new(&o, M)) goto fail;
     {
         const double *f = (const double *)PyArray_DATA(fa), *P = (const double *)PyArray_DATA(Pa);
-        double *Ro = (double *)PyArray_DATA(Ra), *to = (double *)PyArray_DATA(ta);
-        npy_bool *vo = (npy_bool *)PyArray_DATA(va), *so_ = (npy_bool *)PyArray_DATA(sca);
-        npy_intp *no = (npy_intp *)PyArray_DATA(na), m0;
+        npy_intp m0;
         Py_BEGIN_ALLOW_THREADS
         for (m0 = 0; m0 < M; m0 += OP_LANES) {
             double fl[9][OP_LANES], Pl[9][OP_LANES], R[4][9][OP_LANES], t[4][3][OP_LANES], valid[4][OP_LANES];
@@ -316,21 +323,16 @@ static PyObject *core_p3p_general_lanes(PyObject *self, PyObject *args)
             }
             op_p3p_general_lanes((const double(*)[OP_LANES])fl, (const double(*)[OP_LANES])Pl, normalized, R, t, valid,
                                  n, scalar);
-            lanes_unpack(m0, M, R, t, valid, n, scalar, Ro, to, vo, no, so_);
+            lanes_unpack(m0, M, R, t, valid, n, scalar, &o);
         }
         Py_END_ALLOW_THREADS
     }
     Py_DECREF(fa);
     Py_DECREF(Pa);
-    return Py_BuildValue("NNNNN", Ra, ta, va, na, sca);
+    return Py_BuildValue("NNNNN", o.R, o.t, o.valid, o.n, o.scalar);
 fail:
     Py_XDECREF(fa);
     Py_XDECREF(Pa);
-    Py_XDECREF(Ra);
-    Py_XDECREF(ta);
-    Py_XDECREF(va);
-    Py_XDECREF(na);
-    Py_XDECREF(sca);
     return NULL;
 }
 /* ===== end section: P3P ===== */
