@@ -252,6 +252,24 @@ def _compiler(name):
     return cc
 
 
+def _build_harness(tmp_path, source, flags, compiler):
+    """A C harness program linked with p3p.c and p3p_lanes.c, as setup.py compiles them
+    (-std=c99 -O2 -fno-math-errno) plus `flags`; skips where this CPU or compiler lacks x86-64-v3."""
+    cc = _compiler(compiler)
+    v3 = "-march=x86-64-v3" in flags
+    if v3 and not _cpu_has("avx2", "fma", "bmi2"):
+        pytest.skip("CPU without x86-64-v3")
+    (tmp_path / "main.c").write_text(source)
+    exe = tmp_path / "harness"
+    res = subprocess.run([cc, "-std=c99", "-O2", "-fno-math-errno", "-Wall", "-Wextra", *flags, "-I", CORE,
+                          str(tmp_path / "main.c"), os.path.join(CORE, "p3p.c"), os.path.join(CORE, "p3p_lanes.c"),
+                          "-o", str(exe), "-lm"], capture_output=True, text=True)
+    if res.returncode != 0 and v3:
+        pytest.skip("compiler without -march=x86-64-v3: " + res.stderr[-200:])
+    assert res.returncode == 0, res.stderr
+    return exe
+
+
 def _cpu_has(*flags):
     try:
         text = open("/proc/cpuinfo").read()
@@ -269,9 +287,6 @@ def _cpu_has(*flags):
 def test_each_code_path_equals_the_one_problem_solver_in_c(tmp_path, flags, compiler):
     """The lane routine and the one-problem solvers compiled together in a small C program, as
     setup.py compiles them (-std=c99 -O2 -fno-math-errno), once per code path."""
-    cc = _compiler(compiler)
-    if "-march=x86-64-v3" in flags and not _cpu_has("avx2", "fma", "bmi2"):
-        pytest.skip("CPU without x86-64-v3")
     M = 12_000
     rng = np.random.default_rng(41)
     u = np.where(rng.random(M) < 0.5, 1.0, 3.0)
@@ -280,14 +295,7 @@ def test_each_code_path_equals_the_one_problem_solver_in_c(tmp_path, flags, comp
     square = (u == 1.0) & (rng.random(M) < 0.5)
     data = np.concatenate([f.reshape(M, 9), np.ones((M, 1)), u[:, None], square[:, None]], axis=1)
     data.astype(np.float64).tofile(tmp_path / "in.bin")
-    (tmp_path / "main.c").write_text(HARNESS)
-    exe = tmp_path / "harness"
-    res = subprocess.run([cc, "-std=c99", "-O2", "-fno-math-errno", "-Wall", "-Wextra", *flags, "-I", CORE,
-                          str(tmp_path / "main.c"), os.path.join(CORE, "p3p.c"), os.path.join(CORE, "p3p_lanes.c"),
-                          "-o", str(exe), "-lm"], capture_output=True, text=True)
-    if res.returncode != 0 and "-march" in " ".join(flags):
-        pytest.skip("compiler without -march=x86-64-v3: " + res.stderr[-200:])
-    assert res.returncode == 0, res.stderr
+    exe = _build_harness(tmp_path, HARNESS, flags, compiler)
     out = subprocess.run([str(exe), str(tmp_path / "in.bin"), str(M)], capture_output=True, text=True, check=True)
     compared, bad, nscalar = map(int, out.stdout.split())
     assert (compared, bad, nscalar) == (M, 0, 0)
@@ -553,9 +561,6 @@ int main(int argc, char **argv)
 ])
 @pytest.mark.parametrize("compiler", ["cc", "clang"])
 def test_each_code_path_of_the_general_lanes_equals_the_one_problem_solver_in_c(tmp_path, flags, compiler):
-    cc = _compiler(compiler)
-    if "-march=x86-64-v3" in flags and not _cpu_has("avx2", "fma", "bmi2"):
-        pytest.skip("CPU without x86-64-v3")
     M = 12_000
     f1, P1 = moved_protocol(M // 3, 3.0, seed=51)
     f2, P2 = moved_protocol(M // 3, 1.0, seed=52)
@@ -564,14 +569,7 @@ def test_each_code_path_of_the_general_lanes_equals_the_one_problem_solver_in_c(
     perm = np.random.default_rng(54).permutation(M)  # every group a mix
     data = np.concatenate([f[perm].reshape(M, 9), P[perm].reshape(M, 9)], axis=1)
     data.astype(np.float64).tofile(tmp_path / "in.bin")
-    (tmp_path / "main.c").write_text(HARNESS_GENERAL)
-    exe = tmp_path / "harness"
-    res = subprocess.run([cc, "-std=c99", "-O2", "-fno-math-errno", "-Wall", "-Wextra", *flags, "-I", CORE,
-                          str(tmp_path / "main.c"), os.path.join(CORE, "p3p.c"), os.path.join(CORE, "p3p_lanes.c"),
-                          "-o", str(exe), "-lm"], capture_output=True, text=True)
-    if res.returncode != 0 and "-march" in " ".join(flags):
-        pytest.skip("compiler without -march=x86-64-v3: " + res.stderr[-200:])
-    assert res.returncode == 0, res.stderr
+    exe = _build_harness(tmp_path, HARNESS_GENERAL, flags, compiler)
     for norm in ("0", "1"):
         out = subprocess.run([str(exe), str(tmp_path / "in.bin"), str(M), norm], capture_output=True, text=True,
                              check=True)
